@@ -1,0 +1,53 @@
+"""The project's one user-error type.
+
+Errors a user can cause (a bad parameter, an impossible geometry, a missing or malformed file)
+raise :class:`InputError` with a message that names the offending value and the allowed range.
+The command-line interfaces print the message without a traceback and exit with status 2.
+Solver non-convergence is :class:`SolverError` (never a silent number).
+"""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """A value supplied by the user is out of its allowed range or malformed."""
+
+
+class SolverError(RuntimeError):
+    """A linear or nonlinear solver did not converge."""
+
+
+def require(condition: bool, message: str) -> None:
+    """Raise :class:`InputError` with ``message`` unless ``condition`` holds."""
+    if not condition:
+        raise InputError(message)
+
+
+def require_range(
+    name: str,
+    value: float,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    unit: str = "",
+) -> float:
+    """Check ``low <= value <= high`` (bounds optional, open when asked); return ``value``.
+
+    The message names the value and the allowed range, e.g.
+    ``w_over_d = 0.9 is out of range: allowed (1, inf)``.
+    """
+    ok = value == value  # rejects NaN
+    if low is not None:
+        ok = ok and (value > low if low_open else value >= low)
+    if high is not None:
+        ok = ok and (value < high if high_open else value <= high)
+    if not ok:
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        lb = "(" if (low_open or low is None) else "["
+        hb = ")" if (high_open or high is None) else "]"
+        u = f" {unit}" if unit else ""
+        raise InputError(f"{name} = {value!r}{u} is out of range: allowed {lb}{lo}, {hi}{hb}{u}")
+    return value

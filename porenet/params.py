@@ -1,0 +1,301 @@
+"""Parameters of a pore-network erosion run, as validated dataclasses (SI units).
+
+Defaults are the paper's: 40×40 grains, d = 30 µm, ρ = 2750 kg/m³ (quartz-like), water
+μ = 1e-3 Pa·s. Porosity is the void fraction of a slab of height d (DESIGN §3.1):
+
+    φ = 1 − N·(π d³/6) / (Lx·Ly·d),   initial spacing l0 = d·sqrt(π / (6 (1 − φ))).
+
+A configuration round-trips through TOML (:func:`load_config`, :meth:`SimulationConfig.to_dict`)
+and accepts dotted command-line overrides (``dynamics.dt=1e-4``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from porenet.errors import InputError, require, require_range
+
+
+def spacing_for_porosity(porosity: float, diameter: float) -> float:
+    """Initial lattice spacing l0 (m) of a square lattice of spheres with slab porosity φ."""
+    require_range("porosity", porosity, 0.0, 1.0, low_open=True, high_open=True)
+    return diameter * math.sqrt(math.pi / (6.0 * (1.0 - porosity)))
+
+
+def porosity_for_spacing(spacing: float, diameter: float) -> float:
+    """Slab porosity φ of a square lattice with spacing l0 (inverse of spacing_for_porosity)."""
+    return 1.0 - math.pi * diameter**2 / (6.0 * spacing**2)
+
+
+#: smallest porosity whose square lattice has l0 ≥ d (grains just touch): 1 − π/6
+MIN_POROSITY = 1.0 - math.pi / 6.0
+
+
+def slab_porosity(n_grains: int, diameter: float, lx: float, ly: float) -> float:
+    """Void fraction of a slab of height d holding ``n_grains`` spheres in an Lx×Ly box."""
+    return 1.0 - n_grains * (math.pi * diameter**3 / 6.0) / (lx * ly * diameter)
+
+
+def area_fraction(n_grains: int, diameter: float, lx: float, ly: float) -> float:
+    """2D covered-area fraction of the disks (reported beside the slab porosity)."""
+    return n_grains * math.pi * diameter**2 / 4.0 / (lx * ly)
+
+
+@dataclass(frozen=True)
+class GrainParams:
+    """Grains: spheres of diameter ``diameter`` (m) and density ``density`` (kg/m³)."""
+
+    diameter: float = 30e-6
+    density: float = 2750.0
+
+    def __post_init__(self) -> None:
+        require_range("grains.diameter", self.diameter, 0.0, None, low_open=True, unit="m")
+        require_range("grains.density", self.density, 0.0, None, low_open=True, unit="kg/m^3")
+
+
+@dataclass(frozen=True)
+class FluidParams:
+    """Newtonian fluid: dynamic viscosity (Pa·s) and density (kg/m³, for Reynolds numbers)."""
+
+    viscosity: float = 1e-3
+    density: float = 1000.0
+
+    def __post_init__(self) -> None:
+        require_range("fluid.viscosity", self.viscosity, 0.0, None, low_open=True, unit="Pa s")
+        require_range("fluid.density", self.density, 0.0, None, low_open=True, unit="kg/m^3")
+
+
+@dataclass(frozen=True)
+class NetworkParams:
+    """The regularized random network: nx × ny grains, slab porosity, seed.
+
+    ``disorder`` scales the random displacement of each lattice site; 1 gives the paper's
+    maximum modulus (l0 − d)/2 (no overlap possible), 0 a perfect square lattice.
+    """
+
+    nx: int = 40
+    ny: int = 40
+    porosity: float = 0.71
+    seed: int = 0
+    disorder: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.nx, int) and self.nx >= 3, f"network.nx = {self.nx!r} is out of range: allowed integers >= 3")
+        require(isinstance(self.ny, int) and self.ny >= 3, f"network.ny = {self.ny!r} is out of range: allowed integers >= 3")
+        require_range("network.porosity", self.porosity, MIN_POROSITY, 1.0, high_open=True)
+        require_range("network.disorder", self.disorder, 0.0, 1.0)
+        require(isinstance(self.seed, int) and self.seed >= 0, f"network.seed = {self.seed!r} is out of range: allowed integers >= 0")
+
+
+@dataclass(frozen=True)
+class FlowParams:
+    """Pressure drop Δp (Pa) between inlet (top) and outlet (bottom) and the linear solver.
+
+    ``backend``: ``petsc`` (CG + GAMG through petsc4py, the default) or ``scipy`` (sparse
+    Cholesky/LU, the independent cross-check). ``rtol`` is the Krylov relative tolerance.
+    """
+
+    pressure_drop: float = 1.0
+    backend: str = "petsc"
+    rtol: float = 1e-12
+
+    def __post_init__(self) -> None:
+        require_range("flow.pressure_drop", self.pressure_drop, 0.0, None, low_open=True, unit="Pa")
+        require(self.backend in ("petsc", "scipy"), f"flow.backend = {self.backend!r} is not allowed: choose 'petsc' or 'scipy'")
+        require_range("flow.rtol", self.rtol, 0.0, 1e-3, low_open=True)
+
+
+@dataclass(frozen=True)
+class DynamicsParams:
+    """Time stepping of the grains.
+
+    ``dt`` (s) is the fixed step, or the largest step when ``adaptive``; with ``adaptive`` the
+    step is shrunk so that no grain moves more than ``max_step_fraction``·d in one step.
+    ``triangulation``: ``incremental`` (edge flips, fast path) or ``full`` (reference).
+    """
+
+    dt: float = 1e-3
+    adaptive: bool = True
+    max_step_fraction: float = 0.01
+    triangulation: str = "incremental"
+
+    def __post_init__(self) -> None:
+        require_range("dynamics.dt", self.dt, 0.0, None, low_open=True, unit="s")
+        require_range("dynamics.max_step_fraction", self.max_step_fraction, 0.0, 0.5, low_open=True)
+        require(self.triangulation in ("incremental", "full"), f"dynamics.triangulation = {self.triangulation!r} is not allowed: choose 'incremental' or 'full'")
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """Stopping and checkpointing.
+
+    Steady state: the largest displacement relative to the centre of mass over the last
+    ``steady_window`` steps is below ``steady_tol``·d. ``max_steps`` always caps the run.
+    """
+
+    max_steps: int = 20000
+    steady_window: int = 200
+    steady_tol: float = 1e-3
+    checkpoint_every: int = 1000
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.max_steps, int) and self.max_steps >= 0, f"run.max_steps = {self.max_steps!r} is out of range: allowed integers >= 0")
+        require(isinstance(self.steady_window, int) and self.steady_window >= 1, f"run.steady_window = {self.steady_window!r} is out of range: allowed integers >= 1")
+        require_range("run.steady_tol", self.steady_tol, 0.0, None, low_open=True)
+        require(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1, f"run.checkpoint_every = {self.checkpoint_every!r} is out of range: allowed integers >= 1")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything a run needs; written beside its outputs so a folder alone reproduces it."""
+
+    grains: GrainParams = field(default_factory=GrainParams)
+    fluid: FluidParams = field(default_factory=FluidParams)
+    network: NetworkParams = field(default_factory=NetworkParams)
+    flow: FlowParams = field(default_factory=FlowParams)
+    dynamics: DynamicsParams = field(default_factory=DynamicsParams)
+    run: RunParams = field(default_factory=RunParams)
+    #: path of the permeability curve file; empty means the shipped one
+    curve: str = ""
+
+    @property
+    def spacing(self) -> float:
+        """Initial lattice spacing l0 (m)."""
+        return spacing_for_porosity(self.network.porosity, self.grains.diameter)
+
+    @property
+    def box(self) -> tuple[float, float]:
+        """(Lx, Ly) in metres: nx·l0 periodic in x, ny·l0 between the inlet and outlet lines."""
+        l0 = self.spacing
+        return (self.network.nx * l0, self.network.ny * l0)
+
+    @property
+    def drag_rate(self) -> float:
+        """C = 18 μ / (ρ d²) (1/s), the Stokes relaxation rate of one grain per throat."""
+        return 18.0 * self.fluid.viscosity / (self.grains.density * self.grains.diameter**2)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> SimulationConfig:
+        """Return a copy with dotted keys replaced, e.g. ``{"network.porosity": 0.8}``."""
+        data = self.to_dict()
+        for key, value in overrides.items():
+            section, _, name = key.partition(".")
+            if not name:
+                if section not in data or isinstance(data[section], dict):
+                    raise InputError(f"unknown configuration key {key!r}")
+                data[section] = value
+                continue
+            if section not in data or not isinstance(data[section], dict) or name not in data[section]:
+                raise InputError(f"unknown configuration key {key!r}")
+            data[section][name] = value
+        return config_from_dict(data)
+
+
+_SECTIONS = {
+    "grains": GrainParams,
+    "fluid": FluidParams,
+    "network": NetworkParams,
+    "flow": FlowParams,
+    "dynamics": DynamicsParams,
+    "run": RunParams,
+}
+
+
+def _coerce(cls: type, name: str, value: Any) -> Any:
+    kind = {f.name: f.type for f in fields(cls)}[name]
+    try:
+        if kind in ("int", int) and not isinstance(value, bool):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            return int(value) if isinstance(value, str) else value
+        if kind in ("float", float) and not isinstance(value, bool):
+            return float(value)
+        if kind in ("bool", bool) and isinstance(value, str):
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+    except (TypeError, ValueError):
+        raise InputError(f"{cls.__name__}.{name} = {value!r} is not a valid {kind}") from None
+    return value
+
+
+def config_from_dict(data: dict[str, Any]) -> SimulationConfig:
+    """Build a validated config from nested dicts (as read from TOML or JSON)."""
+    unknown = set(data) - set(_SECTIONS) - {"curve"}
+    if unknown:
+        raise InputError(f"unknown configuration section(s) {sorted(unknown)}; allowed {sorted([*_SECTIONS, 'curve'])}")
+    kwargs: dict[str, Any] = {}
+    for section, cls in _SECTIONS.items():
+        values = data.get(section, {})
+        if not isinstance(values, dict):
+            raise InputError(f"configuration section [{section}] must be a table")
+        allowed = {f.name for f in fields(cls)}
+        bad = set(values) - allowed
+        if bad:
+            raise InputError(f"unknown key(s) {sorted(bad)} in [{section}]; allowed {sorted(allowed)}")
+        kwargs[section] = cls(**{k: _coerce(cls, k, v) for k, v in values.items()})
+    return SimulationConfig(**kwargs, curve=str(data.get("curve", "")))
+
+
+def load_config(path: str | Path) -> SimulationConfig:
+    """Read a TOML configuration file (missing keys take the defaults)."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"configuration file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"configuration file {str(p)!r} is not valid TOML: {exc}") from None
+    return config_from_dict(data)
+
+
+def config_to_toml(config: SimulationConfig) -> str:
+    """Serialize a config as TOML (flat tables, no dependency on a TOML writer)."""
+    lines: list[str] = []
+    data = config.to_dict()
+    if data.get("curve"):
+        lines.append(f"curve = {_toml_value(data['curve'])}")
+    for section in _SECTIONS:
+        lines.append(f"\n[{section}]")
+        for k, v in data[section].items():
+            lines.append(f"{k} = {_toml_value(v)}")
+    return "\n".join(lines).lstrip() + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+__all__ = [
+    "MIN_POROSITY",
+    "DynamicsParams",
+    "FlowParams",
+    "FluidParams",
+    "GrainParams",
+    "NetworkParams",
+    "RunParams",
+    "SimulationConfig",
+    "area_fraction",
+    "config_from_dict",
+    "config_to_toml",
+    "load_config",
+    "porosity_for_spacing",
+    "replace",
+    "slab_porosity",
+    "spacing_for_porosity",
+]

@@ -1,0 +1,1 @@
+"""Verification studies and the reproducibility report generator (writes into docs/)."""
