@@ -85,11 +85,20 @@ class NetworkParams:
     disorder: float = 1.0
 
     def __post_init__(self) -> None:
-        require(isinstance(self.nx, int) and self.nx >= 3, f"network.nx = {self.nx!r} is out of range: allowed integers >= 3")
-        require(isinstance(self.ny, int) and self.ny >= 3, f"network.ny = {self.ny!r} is out of range: allowed integers >= 3")
+        require(
+            isinstance(self.nx, int) and self.nx >= 3,
+            f"network.nx = {self.nx!r} is out of range: allowed integers >= 3",
+        )
+        require(
+            isinstance(self.ny, int) and self.ny >= 3,
+            f"network.ny = {self.ny!r} is out of range: allowed integers >= 3",
+        )
         require_range("network.porosity", self.porosity, MIN_POROSITY, 1.0, high_open=True)
         require_range("network.disorder", self.disorder, 0.0, 1.0)
-        require(isinstance(self.seed, int) and self.seed >= 0, f"network.seed = {self.seed!r} is out of range: allowed integers >= 0")
+        require(
+            isinstance(self.seed, int) and self.seed >= 0,
+            f"network.seed = {self.seed!r} is out of range: allowed integers >= 0",
+        )
 
 
 @dataclass(frozen=True)
@@ -106,7 +115,10 @@ class FlowParams:
 
     def __post_init__(self) -> None:
         require_range("flow.pressure_drop", self.pressure_drop, 0.0, None, low_open=True, unit="Pa")
-        require(self.backend in ("petsc", "scipy"), f"flow.backend = {self.backend!r} is not allowed: choose 'petsc' or 'scipy'")
+        require(
+            self.backend in ("petsc", "scipy"),
+            f"flow.backend = {self.backend!r} is not allowed: choose 'petsc' or 'scipy'",
+        )
         require_range("flow.rtol", self.rtol, 0.0, 1e-3, low_open=True)
 
 
@@ -127,7 +139,10 @@ class DynamicsParams:
     def __post_init__(self) -> None:
         require_range("dynamics.dt", self.dt, 0.0, None, low_open=True, unit="s")
         require_range("dynamics.max_step_fraction", self.max_step_fraction, 0.0, 0.5, low_open=True)
-        require(self.triangulation in ("incremental", "full"), f"dynamics.triangulation = {self.triangulation!r} is not allowed: choose 'incremental' or 'full'")
+        require(
+            self.triangulation in ("incremental", "full"),
+            f"dynamics.triangulation = {self.triangulation!r} is not allowed: choose 'incremental' or 'full'",
+        )
 
 
 @dataclass(frozen=True)
@@ -144,10 +159,19 @@ class RunParams:
     checkpoint_every: int = 1000
 
     def __post_init__(self) -> None:
-        require(isinstance(self.max_steps, int) and self.max_steps >= 0, f"run.max_steps = {self.max_steps!r} is out of range: allowed integers >= 0")
-        require(isinstance(self.steady_window, int) and self.steady_window >= 1, f"run.steady_window = {self.steady_window!r} is out of range: allowed integers >= 1")
+        require(
+            isinstance(self.max_steps, int) and self.max_steps >= 0,
+            f"run.max_steps = {self.max_steps!r} is out of range: allowed integers >= 0",
+        )
+        require(
+            isinstance(self.steady_window, int) and self.steady_window >= 1,
+            f"run.steady_window = {self.steady_window!r} is out of range: allowed integers >= 1",
+        )
         require_range("run.steady_tol", self.steady_tol, 0.0, None, low_open=True)
-        require(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1, f"run.checkpoint_every = {self.checkpoint_every!r} is out of range: allowed integers >= 1")
+        require(
+            isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
+            f"run.checkpoint_every = {self.checkpoint_every!r} is out of range: allowed integers >= 1",
+        )
 
 
 @dataclass(frozen=True)
@@ -192,7 +216,11 @@ class SimulationConfig:
                     raise InputError(f"unknown configuration key {key!r}")
                 data[section] = value
                 continue
-            if section not in data or not isinstance(data[section], dict) or name not in data[section]:
+            if (
+                section not in data
+                or not isinstance(data[section], dict)
+                or name not in data[section]
+            ):
                 raise InputError(f"unknown configuration key {key!r}")
             data[section][name] = value
         return config_from_dict(data)
@@ -232,7 +260,9 @@ def config_from_dict(data: dict[str, Any]) -> SimulationConfig:
     """Build a validated config from nested dicts (as read from TOML or JSON)."""
     unknown = set(data) - set(_SECTIONS) - {"curve"}
     if unknown:
-        raise InputError(f"unknown configuration section(s) {sorted(unknown)}; allowed {sorted([*_SECTIONS, 'curve'])}")
+        raise InputError(
+            f"unknown configuration section(s) {sorted(unknown)}; allowed {sorted([*_SECTIONS, 'curve'])}"
+        )
     kwargs: dict[str, Any] = {}
     for section, cls in _SECTIONS.items():
         values = data.get(section, {})
@@ -241,7 +271,9 @@ def config_from_dict(data: dict[str, Any]) -> SimulationConfig:
         allowed = {f.name for f in fields(cls)}
         bad = set(values) - allowed
         if bad:
-            raise InputError(f"unknown key(s) {sorted(bad)} in [{section}]; allowed {sorted(allowed)}")
+            raise InputError(
+                f"unknown key(s) {sorted(bad)} in [{section}]; allowed {sorted(allowed)}"
+            )
         kwargs[section] = cls(**{k: _coerce(cls, k, v) for k, v in values.items()})
     return SimulationConfig(**kwargs, curve=str(data.get("curve", "")))
 

@@ -37,22 +37,25 @@ debian)
     .venv/bin/python -c "import dolfinx, petsc4py, gmsh; print('setup: debian route ready, dolfinx', dolfinx.__version__)"
     ;;
 wheels)
+    # First interpreter >= 3.12 that actually runs (pyenv shims exist for versions not selected).
     py=""
-    for cand in python3.13 python3.12; do
-        if command -v "$cand" >/dev/null 2>&1; then py=$(command -v "$cand"); break; fi
-    done
-    if [ -z "$py" ] && command -v pyenv >/dev/null 2>&1; then
-        for v in $(pyenv versions --bare 2>/dev/null | sort -rV); do
-            cand="$(pyenv root)/versions/$v/bin/python3"
-            if [ -x "$cand" ] && "$cand" -c 'import sys; sys.exit(sys.version_info < (3, 12))'; then
-                py=$cand; break
-            fi
+    cands=()
+    if command -v pyenv >/dev/null 2>&1; then
+        for v in $(pyenv versions --bare 2>/dev/null | sort -V); do
+            cands+=("$(pyenv root)/versions/$v/bin/python3")
         done
     fi
-    if [ -z "$py" ] || ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then
+    cands+=(python3.12 python3.13 python3)
+    for cand in "${cands[@]}"; do
+        if "$cand" -c 'import sys; sys.exit(sys.version_info < (3, 12))' >/dev/null 2>&1; then
+            py=$cand; break
+        fi
+    done
+    if [ -z "$py" ]; then
         echo "setup: no Python >= 3.12 found on this machine; the wheel route cannot be set up"
         exit 3
     fi
+    echo "setup: wheel route uses $py ($("$py" --version 2>&1))"
     if [ ! -x .venv-wheels/bin/python ]; then
         "$py" -m venv .venv-wheels
     fi

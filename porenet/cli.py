@@ -1,0 +1,182 @@
+"""``porenet`` command line: run, resume, show, network, export.
+
+Every user error prints ``error: <message>`` (naming the value and its allowed range) and exits
+with status 2, without a traceback and without leaving a half-written output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from porenet.errors import InputError, SolverError
+
+
+def _config_from_args(args: argparse.Namespace):
+    from porenet.params import SimulationConfig, load_config
+
+    config = load_config(args.config) if getattr(args, "config", None) else SimulationConfig()
+    overrides: dict[str, Any] = {}
+    if getattr(args, "porosity", None) is not None:
+        overrides["network.porosity"] = args.porosity
+    if getattr(args, "grains", None) is not None:
+        overrides["network.nx"] = args.grains
+        overrides["network.ny"] = args.grains
+    if getattr(args, "seed", None) is not None:
+        overrides["network.seed"] = args.seed
+    if getattr(args, "max_steps", None) is not None:
+        overrides["run.max_steps"] = args.max_steps
+    if getattr(args, "pressure_drop", None) is not None:
+        overrides["flow.pressure_drop"] = args.pressure_drop
+    if getattr(args, "backend", None) is not None:
+        overrides["flow.backend"] = args.backend
+    if getattr(args, "curve", None) is not None:
+        overrides["curve"] = args.curve
+    for item in getattr(args, "set", None) or []:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise InputError(f"--set {item!r} must look like section.key=value")
+        overrides[key.strip()] = _parse_value(value.strip())
+    return config.with_overrides(overrides) if overrides else config
+
+
+def _parse_value(text: str) -> Any:
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _emit(args: argparse.Namespace, summary: dict, lines: list[str]) -> None:
+    if getattr(args, "json", False):
+        json.dump(summary, sys.stdout, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+        sys.stdout.write("\n")
+    else:
+        print("\n".join(lines))
+
+
+def _add_common(p: argparse.ArgumentParser, *, run: bool) -> None:
+    p.add_argument("--config", help="TOML configuration file (defaults: the paper's parameters)")
+    p.add_argument("--porosity", type=float, help="slab porosity φ of the initial lattice")
+    p.add_argument("--grains", type=int, help="grains per side (N×N network)")
+    p.add_argument("--seed", type=int, help="seed of the random network")
+    p.add_argument("--pressure-drop", type=float, help="Δp between inlet and outlet lines (Pa)")
+    p.add_argument("--backend", choices=("petsc", "scipy"), help="pressure solver backend")
+    p.add_argument("--curve", help="permeability curve JSON (default: the shipped one)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override any configuration value, e.g. --set dynamics.dt=0.01")
+    if run:
+        p.add_argument("--max-steps", type=int, help="step cap")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def cmd_network(args: argparse.Namespace) -> int:
+    from porenet.network import initial_network_summary
+
+    config = _config_from_args(args)
+    summary = initial_network_summary(config)
+    _emit(args, summary, [f"{k}: {v}" for k, v in summary.items()])
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from porenet.runner import Progress, start_run
+
+    config = _config_from_args(args)
+    summary = start_run(config, args.out, progress=None if args.quiet else Progress())
+    _emit(args, summary, _summary_lines(summary, args.out))
+    return 130 if summary["status"] == "interrupted" else 0
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from porenet.runner import Progress, resume_run
+
+    summary = resume_run(args.dir, progress=None if args.quiet else Progress(),
+                         max_steps=args.max_steps)
+    _emit(args, summary, _summary_lines(summary, args.dir))
+    return 130 if summary["status"] == "interrupted" else 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from porenet.network import render_run
+    from porenet.runner import load_summary
+
+    summary = load_summary(args.dir)
+    summary["png"] = str(render_run(args.dir))
+    _emit(args, summary, _summary_lines(summary, args.dir) + [f"picture: {summary['png']}"])
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from porenet.network import export_run
+
+    path = export_run(args.dir, args.output)
+    summary = {"export": str(path)}
+    _emit(args, summary, [f"wrote {path} (OpenPNM names)"])
+    return 0
+
+
+def _summary_lines(summary: dict, out: str | Path) -> list[str]:
+    return [
+        f"run folder: {out}",
+        f"status: {summary['status']} after {summary['steps']} steps (t = {summary['time']:.4g} s)",
+        f"porosity {summary['porosity']}, {summary['grains']} grains, seed {summary['seed']}",
+        f"κ_macro = {summary['kappa_macro']:.6g} m²  (κ_macro/κ0 = {summary['kappa_over_kappa0']:.6g})",
+        f"touching pairs: {summary['touching_pairs']}",
+    ]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="porenet", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("network", help="build the initial network and solve the flow once")
+    _add_common(p, run=False)
+    p.set_defaults(func=cmd_network)
+
+    p = sub.add_parser("run", help="run one realization until steady (or the step cap)")
+    _add_common(p, run=True)
+    p.add_argument("--out", required=True, help="run folder (must not hold a run yet)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("resume", help="continue a run from its last checkpoint")
+    p.add_argument("dir")
+    p.add_argument("--max-steps", type=int, help="raise the step cap")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_resume)
+
+    p = sub.add_parser("show", help="summary and PNG of a run folder")
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser("export", help="export a run's final network as NPZ with OpenPNM names")
+    p.add_argument("dir")
+    p.add_argument("--output", help="NPZ path (default DIR/network_openpnm.npz)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SolverError as exc:
+        print(f"solver error: {exc}", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

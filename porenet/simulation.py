@@ -1,0 +1,237 @@
+"""The erosion-deposition loop: flow → drag → contacts → re-triangulation, until steady.
+
+One step (all SI units):
+
+1. restore the periodic Delaunay triangulation of the grain centres (edge flips, or a full
+   re-triangulation on the reference path);
+2. build the throats (w, l, direction) and their conductances g = w·d·κ(w/d)/(μ·l);
+3. solve the pore pressures with the reservoirs at p_in (top line) and p_out (bottom line);
+4. average each grain's throat velocities, v̄ = Σ v_f / n, and integrate the drag law exactly
+   over Δt (fixed, or adaptive so that no grain moves more than a set fraction of d);
+5. go to the centre-of-mass frame (the inlet and outlet lines travel with the centre of mass),
+   remove overlaps and wall crossings along the contact normals (frictionless hard disks) and
+   the approaching normal velocities;
+6. update the steady-state measure: the largest centre-of-mass-frame displacement over the
+   last ``steady_window`` steps.
+
+Resume identity: the linear solver is rebuilt at every checkpoint step in every run, and the
+checkpoint carries the triangulation and the warm-start pressure, so a resumed run repeats the
+uninterrupted run bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from porenet.contacts import remove_approach_velocity, resolve_contacts
+from porenet.curve import PermeabilityCurve
+from porenet.dynamics import SteadyStateMonitor, adaptive_time_step, integrate_drag, mean_fluid_velocity
+from porenet.errors import InputError
+from porenet.flow import FlowSolution, PressureSolver, throat_conductance
+from porenet.lattice import regularized_random_network
+from porenet.params import SimulationConfig
+from porenet.throats import Throats, build_throats
+from porenet.triangulation import PeriodicTriangulation, repair, triangulate
+
+#: names of the per-step time series, in the order of ``timeseries.csv``
+SERIES = ("step", "time", "dt", "kappa_over_kappa0", "mean_speed", "contacts", "measure", "flips")
+
+
+@dataclass
+class NetworkState:
+    """Grains in the centre-of-mass frame (positions, m; x in [0, Lx)) and their lab velocities (m/s)."""
+
+    step: int
+    time: float
+    positions: np.ndarray
+    velocities: np.ndarray
+    com_displacement: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+@dataclass(frozen=True)
+class StepDiagnostics:
+    dt: float
+    kappa_over_kappa0: float
+    mean_speed: float
+    contacts: int
+    measure: float
+    flips: int
+
+
+class Simulation:
+    """One realization: owns the state, the triangulation, the pressure solver and the monitor."""
+
+    def __init__(self, config: SimulationConfig, curve: PermeabilityCurve | None = None,
+                 state: NetworkState | None = None,
+                 triangulation: PeriodicTriangulation | None = None) -> None:
+        self.config = config
+        self.curve = curve if curve is not None else PermeabilityCurve.load(config.curve or None)
+        self.lx, self.ly = config.box
+        self.diameter = config.grains.diameter
+        if state is None:
+            positions, _ = regularized_random_network(config.network, self.diameter)
+            state = NetworkState(step=0, time=0.0, positions=positions,
+                                 velocities=np.zeros_like(positions))
+        self.state = state
+        self.y_bounds = (0.0, self.ly)  # outlet (bottom) and inlet (top) lines, COM frame
+        self.triangulation = triangulation if triangulation is not None else triangulate(
+            state.positions, self.lx)
+        self.monitor = SteadyStateMonitor(config.run.steady_window, config.run.steady_tol * self.diameter)
+        self.series: dict[str, list[float]] = {k: [] for k in SERIES}
+        self._solver = self._new_solver()
+        self.throats: Throats | None = None
+        self.flow: FlowSolution | None = None
+        self.timings = {"triangulation": 0.0, "assembly": 0.0, "solve": 0.0, "dynamics": 0.0}
+
+    def _new_solver(self) -> PressureSolver:
+        return PressureSolver(backend=self.config.flow.backend, rtol=self.config.flow.rtol)
+
+    # -- the physics of one step -------------------------------------------------------------
+    def solve_flow(self) -> FlowSolution:
+        """Throats and pressure field of the current configuration."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        throats = build_throats(self.triangulation, self.state.positions, self.y_bounds[1], self.y_bounds[0])
+        g = throat_conductance(throats.width, throats.length, self.diameter, cfg.fluid.viscosity, self.curve)
+        t1 = time.perf_counter()
+        flow = self._solver.solve(throats, g, n_pores=len(self.triangulation.triangles),
+                                  p_in=cfg.flow.pressure_drop, p_out=0.0, lx=self.lx, ly=self.ly,
+                                  d=self.diameter, mu=cfg.fluid.viscosity)
+        t2 = time.perf_counter()
+        self.timings["assembly"] += t1 - t0
+        self.timings["solve"] += t2 - t1
+        self.throats, self.flow = throats, flow
+        return flow
+
+    def kappa0(self) -> float:
+        return self.curve.kappa0_over_d2 * self.diameter**2
+
+    def step(self) -> StepDiagnostics:
+        cfg, st = self.config, self.state
+        if st.step % cfg.run.checkpoint_every == 0:
+            self._solver = self._new_solver()  # resume identity, see module docstring
+        t0 = time.perf_counter()
+        if cfg.dynamics.triangulation == "full":
+            self.triangulation, flips = triangulate(st.positions, self.lx), 0
+        else:
+            self.triangulation, flips = repair(self.triangulation, st.positions)
+        self.timings["triangulation"] += time.perf_counter() - t0
+
+        flow = self.solve_flow()
+
+        t3 = time.perf_counter()
+        n_grains = len(st.positions)
+        v_bar, n = mean_fluid_velocity(flow.throat_velocity, self.throats.grains, n_grains)
+        rate = cfg.drag_rate
+        dt = cfg.dynamics.dt
+        if cfg.dynamics.adaptive:
+            dt = adaptive_time_step(st.velocities, v_bar, n, rate, cfg.dynamics.dt,
+                                    cfg.dynamics.max_step_fraction * self.diameter)
+        dx, v = integrate_drag(st.velocities, v_bar, n, rate, dt)
+        mean_dx = dx.mean(axis=0)
+        contact = resolve_contacts(st.positions, dx - mean_dx, self.diameter, self.lx, self.y_bounds)
+        v = remove_approach_velocity(v, st.positions + contact.dx, contact.pairs, contact.normals,
+                                     diameter=self.diameter, lx=self.lx, y_bounds=self.y_bounds,
+                                     frame_velocity=v.mean(axis=0))
+        new = st.positions + contact.dx
+        new[:, 0] %= self.lx
+        measure = self.monitor.update(contact.dx)
+        st.positions, st.velocities = new, v
+        st.com_displacement = st.com_displacement + mean_dx
+        st.step += 1
+        st.time += dt
+        self.timings["dynamics"] += time.perf_counter() - t3
+
+        diag = StepDiagnostics(
+            dt=dt,
+            kappa_over_kappa0=flow.kappa_macro / self.kappa0(),
+            mean_speed=float(np.sqrt((v**2).sum(axis=1)).mean()),
+            contacts=int(len(contact.pairs)),
+            measure=float(measure),
+            flips=int(flips),
+        )
+        for key, value in zip(SERIES, (st.step, st.time, *dataclasses.astuple(diag)), strict=True):
+            self.series[key].append(value)
+        return diag
+
+    @property
+    def is_steady(self) -> bool:
+        return self.monitor.is_steady
+
+    def run(self, on_step: Callable[[Simulation, StepDiagnostics], None] | None = None,
+            should_checkpoint: Callable[[Simulation], None] | None = None) -> str:
+        """Step until steady or ``max_steps``; returns ``'steady'`` or ``'step cap'``."""
+        cfg = self.config
+        while self.state.step < cfg.run.max_steps:
+            diag = self.step()
+            if on_step is not None:
+                on_step(self, diag)
+            if should_checkpoint is not None and self.state.step % cfg.run.checkpoint_every == 0:
+                should_checkpoint(self)
+            if self.is_steady:
+                return "steady"
+        return "step cap"
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def checkpoint_arrays(self) -> dict[str, np.ndarray]:
+        st, tri = self.state, self.triangulation
+        arrays = {
+            "step": np.array(st.step), "time": np.array(st.time),
+            "positions": st.positions, "velocities": st.velocities,
+            "com_displacement": st.com_displacement,
+            "diameter": np.array(self.diameter), "box": np.array([self.lx, self.ly]),
+            "monitor": self.monitor.state_array(),
+        }
+        for f in dataclasses.fields(tri):
+            arrays["tri_" + f.name] = np.asarray(getattr(tri, f.name))
+        for key in SERIES:
+            arrays["series_" + key] = np.asarray(self.series[key], dtype=float)
+        return arrays
+
+    @classmethod
+    def from_checkpoint(cls, config: SimulationConfig, arrays: dict[str, np.ndarray],
+                        curve: PermeabilityCurve | None = None) -> Simulation:
+        try:
+            state = NetworkState(step=int(arrays["step"]), time=float(arrays["time"]),
+                                 positions=arrays["positions"].copy(),
+                                 velocities=arrays["velocities"].copy(),
+                                 com_displacement=arrays["com_displacement"].copy())
+            tri_kwargs = {}
+            for f in dataclasses.fields(PeriodicTriangulation):
+                value = arrays["tri_" + f.name]
+                tri_kwargs[f.name] = float(value) if value.ndim == 0 else value.copy()
+            tri = PeriodicTriangulation(**tri_kwargs)
+        except KeyError as exc:
+            raise InputError(f"checkpoint is missing the array {exc.args[0]!r}") from None
+        sim = cls(config, curve=curve, state=state, triangulation=tri)
+        sim.monitor.load_state_array(arrays["monitor"])
+        for key in SERIES:
+            sim.series[key] = list(arrays["series_" + key])
+        return sim
+
+
+def grain_reynolds_number(config: SimulationConfig, speed: float) -> float:
+    """Re = ρ_f·v·d/μ of a grain-scale flow speed ``speed`` (m/s)."""
+    return config.fluid.density * speed * config.grains.diameter / config.fluid.viscosity
+
+
+def darcy_speed_estimate(config: SimulationConfig, curve: PermeabilityCurve) -> float:
+    """Superficial speed κ0·Δp/(μ·Ly) (m/s), an a-priori scale for the grain Reynolds number."""
+    _, ly = config.box
+    kappa0 = curve.kappa0_over_d2 * config.grains.diameter**2
+    return kappa0 * config.flow.pressure_drop / (config.fluid.viscosity * ly)
+
+
+def stokes_time(config: SimulationConfig) -> float:
+    """1/C = ρ d²/(18 μ) (s): the drag relaxation time of one grain per throat."""
+    return 1.0 / config.drag_rate
+
+
+_ = (math, Path)
