@@ -60,16 +60,21 @@ def _emit(args: argparse.Namespace, summary: dict, lines: list[str]) -> None:
         print("\n".join(lines))
 
 
-def _add_common(p: argparse.ArgumentParser, *, run: bool) -> None:
+def _add_common(p: argparse.ArgumentParser, *, run: bool, porosity: bool = True) -> None:
     p.add_argument("--config", help="TOML configuration file (defaults: the paper's parameters)")
-    p.add_argument("--porosity", type=float, help="slab porosity φ of the initial lattice")
+    if porosity:
+        p.add_argument("--porosity", type=float, help="slab porosity φ of the initial lattice")
     p.add_argument("--grains", type=int, help="grains per side (N×N network)")
     p.add_argument("--seed", type=int, help="seed of the random network")
     p.add_argument("--pressure-drop", type=float, help="Δp between inlet and outlet lines (Pa)")
     p.add_argument("--backend", choices=("petsc", "scipy"), help="pressure solver backend")
     p.add_argument("--curve", help="permeability curve JSON (default: the shipped one)")
-    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="override any configuration value, e.g. --set dynamics.dt=0.01")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override any configuration value, e.g. --set dynamics.dt=0.01",
+    )
     if run:
         p.add_argument("--max-steps", type=int, help="step cap")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -96,8 +101,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_resume(args: argparse.Namespace) -> int:
     from porenet.runner import Progress, resume_run
 
-    summary = resume_run(args.dir, progress=None if args.quiet else Progress(),
-                         max_steps=args.max_steps)
+    summary = resume_run(
+        args.dir, progress=None if args.quiet else Progress(), max_steps=args.max_steps
+    )
     _emit(args, summary, _summary_lines(summary, args.dir))
     return 130 if summary["status"] == "interrupted" else 0
 
@@ -118,6 +124,30 @@ def cmd_export(args: argparse.Namespace) -> int:
     path = export_run(args.dir, args.output)
     summary = {"export": str(path)}
     _emit(args, summary, [f"wrote {path} (OpenPNM names)"])
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from porenet.sweep import parse_porosities, run_sweep, tasks_for
+
+    config = _config_from_args(args)
+    tasks = tasks_for(
+        args.out,
+        parse_porosities(args.porosity_list),
+        args.realizations,
+        first_seed=args.first_seed,
+    )
+    results = run_sweep(config, tasks, jobs=args.jobs)
+    summary = {
+        "runs": len(results),
+        "out": str(args.out),
+        "finished": sum(r.get("status") in ("steady", "step cap") for r in results),
+    }
+    _emit(
+        args,
+        summary,
+        [f"sweep: {summary['finished']}/{summary['runs']} runs finished in {args.out}"],
+    )
     return 0
 
 
@@ -144,6 +174,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder (must not hold a run yet)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "sweep", help="porosities × realizations, in parallel processes or MPI ranks"
+    )
+    _add_common(p, run=True, porosity=False)
+    p.add_argument(
+        "--porosity",
+        dest="porosity_list",
+        default="0.57,0.71,0.80",
+        help="porosities: 0.57,0.71,0.80 or start:stop:step",
+    )
+    p.add_argument("--realizations", type=int, default=5)
+    p.add_argument("--first-seed", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1, help="parallel processes (ignored under mpirun)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("resume", help="continue a run from its last checkpoint")
     p.add_argument("dir")

@@ -52,8 +52,12 @@ def _final_simulation(folder: str | Path):
     folder = Path(folder)
     config = load_config(folder / CONFIG)
     final = read_npz(folder / FINAL)
-    state = NetworkState(step=int(final["step"]), time=float(final["time"]),
-                         positions=final["positions"], velocities=final["velocities"])
+    state = NetworkState(
+        step=int(final["step"]),
+        time=float(final["time"]),
+        positions=final["positions"],
+        velocities=final["velocities"],
+    )
     sim = Simulation(config, state=state)
     sim.solve_flow()
     return sim
@@ -68,12 +72,23 @@ def render_run(folder: str | Path) -> Path:
     sim = _final_simulation(folder)
     segments = throat_segments(sim)
     q = np.abs(sim.flow.throat_flow)
-    png = plot_configuration(folder / "configuration.png", sim.state.positions, sim.diameter,
-                             sim.lx, sim.y_bounds, throat_segments=segments, throat_values=q,
-                             title=f"φ = {sim.config.network.porosity}, step {sim.state.step}")
-    write_network_vtp(folder / "network.vtp", sim.state.positions, sim.diameter, segments,
-                      throat_data={"Q": q, "width": sim.throats.width,
-                                   "conductance": _conductance(sim)})
+    png = plot_configuration(
+        folder / "configuration.png",
+        sim.state.positions,
+        sim.diameter,
+        sim.lx,
+        sim.y_bounds,
+        throat_segments=segments,
+        throat_values=q,
+        title=f"φ = {sim.config.network.porosity}, step {sim.state.step}",
+    )
+    write_network_vtp(
+        folder / "network.vtp",
+        sim.state.positions,
+        sim.diameter,
+        segments,
+        throat_data={"Q": q, "width": sim.throats.width, "conductance": _conductance(sim)},
+    )
     return Path(png)
 
 
@@ -81,7 +96,9 @@ def _conductance(sim) -> np.ndarray:
     from porenet.flow import throat_conductance
 
     t = sim.throats
-    return throat_conductance(t.width, t.length, sim.diameter, sim.config.fluid.viscosity, sim.curve)
+    return throat_conductance(
+        t.width, t.length, sim.diameter, sim.config.fluid.viscosity, sim.curve
+    )
 
 
 def throat_segments(sim) -> np.ndarray:
@@ -102,7 +119,17 @@ def export_run(folder: str | Path, output: str | Path | None = None) -> Path:
     sim = _final_simulation(folder)
     path = Path(output) if output else folder / "network_openpnm.npz"
     cfg = sim.config
-    export_openpnm(path, sim.throats, sim.state.positions, _conductance(sim), sim.flow,
-                   p_in=cfg.flow.pressure_drop, p_out=0.0, lx=sim.lx, ly=sim.ly,
-                   d=sim.diameter, mu=cfg.fluid.viscosity)
+    export_openpnm(
+        path,
+        sim.throats,
+        sim.state.positions,
+        _conductance(sim),
+        sim.flow,
+        p_in=cfg.flow.pressure_drop,
+        p_out=0.0,
+        lx=sim.lx,
+        ly=sim.ly,
+        d=sim.diameter,
+        mu=cfg.fluid.viscosity,
+    )
     return path

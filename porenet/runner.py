@@ -30,7 +30,11 @@ from porenet.params import SimulationConfig, config_to_toml, load_config
 from porenet.simulation import SERIES, Simulation
 
 CONFIG, CHECKPOINT, FINAL, SERIES_CSV, SUMMARY, PROVENANCE = (
-    "config.toml", "checkpoint.npz", "state_final.npz", "timeseries.csv", "summary.json",
+    "config.toml",
+    "checkpoint.npz",
+    "state_final.npz",
+    "timeseries.csv",
+    "summary.json",
     "provenance.json",
 )
 
@@ -60,9 +64,14 @@ class Progress:
         frac = sim.state.step / cap if cap else 1.0
         bar = "#" * int(20 * frac) + "." * (20 - int(20 * frac))
         tol = sim.config.run.steady_tol
-        print(f"\r[{bar}] step {sim.state.step}/{cap}  {rate:7.0f} steps/s  "
-              f"steady measure {diag.measure / sim.diameter:.2e} d (tol {tol:g} d)  "
-              f"κ/κ0 {diag.kappa_over_kappa0:.4g}", end="", file=self.stream, flush=True)
+        print(
+            f"\r[{bar}] step {sim.state.step}/{cap}  {rate:7.0f} steps/s  "
+            f"steady measure {diag.measure / sim.diameter:.2e} d (tol {tol:g} d)  "
+            f"κ/κ0 {diag.kappa_over_kappa0:.4g}",
+            end="",
+            file=self.stream,
+            flush=True,
+        )
 
     def close(self) -> None:
         if self.stream is not None and self._t0:
@@ -78,25 +87,33 @@ def curve_for(config: SimulationConfig):
 def start_run(config: SimulationConfig, out: str | Path, progress: Progress | None = None) -> dict:
     out = Path(out)
     if (out / CHECKPOINT).exists() or (out / SUMMARY).exists():
-        raise InputError(f"output folder {str(out)!r} already holds a run; use 'porenet resume {out}' "
-                         "or choose another --out")
+        raise InputError(
+            f"output folder {str(out)!r} already holds a run; use 'porenet resume {out}' "
+            "or choose another --out"
+        )
     curve = curve_for(config)
     sim = Simulation(config, curve=curve)  # validates everything before anything is written
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / CONFIG, config_to_toml(config))
     curve_path = curve.source if getattr(curve, "source", None) else None
-    write_json_atomic(out / PROVENANCE, provenance({
-        "seed": config.network.seed,
-        "curve_file": str(curve_path) if curve_path else None,
-        "curve_sha256": sha256_of(curve_path) if curve_path else None,
-        "curve_provisional": bool(getattr(curve, "provisional", False)),
-    }))
+    write_json_atomic(
+        out / PROVENANCE,
+        provenance(
+            {
+                "seed": config.network.seed,
+                "curve_file": str(curve_path) if curve_path else None,
+                "curve_sha256": sha256_of(curve_path) if curve_path else None,
+                "curve_provisional": bool(getattr(curve, "provisional", False)),
+            }
+        ),
+    )
     write_checkpoint(sim, out)
     return _drive(sim, out, progress)
 
 
-def resume_run(out: str | Path, progress: Progress | None = None,
-               max_steps: int | None = None) -> dict:
+def resume_run(
+    out: str | Path, progress: Progress | None = None, max_steps: int | None = None
+) -> dict:
     out = Path(out)
     if not (out / CONFIG).is_file() or not (out / CHECKPOINT).is_file():
         raise InputError(f"{str(out)!r} is not a run folder (needs {CONFIG} and {CHECKPOINT})")
@@ -128,20 +145,29 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
             progress.close()
     wall = time.perf_counter() - t0
     write_checkpoint(sim, out)
-    summary = finish(sim, out, status=status, wall_time=wall, steps_this_session=sim.state.step - start_step)
+    summary = finish(
+        sim, out, status=status, wall_time=wall, steps_this_session=sim.state.step - start_step
+    )
     return summary
 
 
-def finish(sim: Simulation, out: Path, *, status: str, wall_time: float,
-           steps_this_session: int) -> dict:
+def finish(
+    sim: Simulation, out: Path, *, status: str, wall_time: float, steps_this_session: int
+) -> dict:
     """Write the final state, time series and summary (also after an interruption)."""
     from porenet.analysis import touching_pairs
 
     st = sim.state
     flow = sim.solve_flow()  # the flow of the final configuration
-    write_npz_atomic(out / FINAL, positions=st.positions, velocities=st.velocities,
-                     diameter=np.array(sim.diameter), box=np.array([sim.lx, sim.ly]),
-                     step=np.array(st.step), time=np.array(st.time))
+    write_npz_atomic(
+        out / FINAL,
+        positions=st.positions,
+        velocities=st.velocities,
+        diameter=np.array(sim.diameter),
+        box=np.array([sim.lx, sim.ly]),
+        step=np.array(st.step),
+        time=np.array(st.time),
+    )
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow(SERIES)
@@ -160,7 +186,9 @@ def finish(sim: Simulation, out: Path, *, status: str, wall_time: float,
         "kappa_macro": flow.kappa_macro,
         "kappa_over_kappa0": flow.kappa_macro / sim.kappa0(),
         "touching_pairs": int(len(pairs)),
-        "steady_measure_over_d": (sim.series["measure"][-1] / sim.diameter) if sim.series["measure"] else None,
+        "steady_measure_over_d": (sim.series["measure"][-1] / sim.diameter)
+        if sim.series["measure"]
+        else None,
         "wall_time_s": wall_time,
         "steps_per_s": steps_this_session / wall_time if wall_time > 0 else None,
         "timings_s": dict(sim.timings),

@@ -22,17 +22,20 @@ uninterrupted run bit for bit.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from porenet.contacts import remove_approach_velocity, resolve_contacts
 from porenet.curve import PermeabilityCurve
-from porenet.dynamics import SteadyStateMonitor, adaptive_time_step, integrate_drag, mean_fluid_velocity
+from porenet.dynamics import (
+    SteadyStateMonitor,
+    adaptive_time_step,
+    integrate_drag,
+    mean_fluid_velocity,
+)
 from porenet.errors import InputError
 from porenet.flow import FlowSolution, PressureSolver, throat_conductance
 from porenet.lattice import regularized_random_network
@@ -68,22 +71,30 @@ class StepDiagnostics:
 class Simulation:
     """One realization: owns the state, the triangulation, the pressure solver and the monitor."""
 
-    def __init__(self, config: SimulationConfig, curve: PermeabilityCurve | None = None,
-                 state: NetworkState | None = None,
-                 triangulation: PeriodicTriangulation | None = None) -> None:
+    def __init__(
+        self,
+        config: SimulationConfig,
+        curve: PermeabilityCurve | None = None,
+        state: NetworkState | None = None,
+        triangulation: PeriodicTriangulation | None = None,
+    ) -> None:
         self.config = config
         self.curve = curve if curve is not None else PermeabilityCurve.load(config.curve or None)
         self.lx, self.ly = config.box
         self.diameter = config.grains.diameter
         if state is None:
             positions, _ = regularized_random_network(config.network, self.diameter)
-            state = NetworkState(step=0, time=0.0, positions=positions,
-                                 velocities=np.zeros_like(positions))
+            state = NetworkState(
+                step=0, time=0.0, positions=positions, velocities=np.zeros_like(positions)
+            )
         self.state = state
         self.y_bounds = (0.0, self.ly)  # outlet (bottom) and inlet (top) lines, COM frame
-        self.triangulation = triangulation if triangulation is not None else triangulate(
-            state.positions, self.lx)
-        self.monitor = SteadyStateMonitor(config.run.steady_window, config.run.steady_tol * self.diameter)
+        self.triangulation = (
+            triangulation if triangulation is not None else triangulate(state.positions, self.lx)
+        )
+        self.monitor = SteadyStateMonitor(
+            config.run.steady_window, config.run.steady_tol * self.diameter
+        )
         self.series: dict[str, list[float]] = {k: [] for k in SERIES}
         self._solver = self._new_solver()
         self.throats: Throats | None = None
@@ -98,12 +109,24 @@ class Simulation:
         """Throats and pressure field of the current configuration."""
         cfg = self.config
         t0 = time.perf_counter()
-        throats = build_throats(self.triangulation, self.state.positions, self.y_bounds[1], self.y_bounds[0])
-        g = throat_conductance(throats.width, throats.length, self.diameter, cfg.fluid.viscosity, self.curve)
+        throats = build_throats(
+            self.triangulation, self.state.positions, self.y_bounds[1], self.y_bounds[0]
+        )
+        g = throat_conductance(
+            throats.width, throats.length, self.diameter, cfg.fluid.viscosity, self.curve
+        )
         t1 = time.perf_counter()
-        flow = self._solver.solve(throats, g, n_pores=len(self.triangulation.triangles),
-                                  p_in=cfg.flow.pressure_drop, p_out=0.0, lx=self.lx, ly=self.ly,
-                                  d=self.diameter, mu=cfg.fluid.viscosity)
+        flow = self._solver.solve(
+            throats,
+            g,
+            n_pores=len(self.triangulation.triangles),
+            p_in=cfg.flow.pressure_drop,
+            p_out=0.0,
+            lx=self.lx,
+            ly=self.ly,
+            d=self.diameter,
+            mu=cfg.fluid.viscosity,
+        )
         t2 = time.perf_counter()
         self.timings["assembly"] += t1 - t0
         self.timings["solve"] += t2 - t1
@@ -132,14 +155,29 @@ class Simulation:
         rate = cfg.drag_rate
         dt = cfg.dynamics.dt
         if cfg.dynamics.adaptive:
-            dt = adaptive_time_step(st.velocities, v_bar, n, rate, cfg.dynamics.dt,
-                                    cfg.dynamics.max_step_fraction * self.diameter)
+            dt = adaptive_time_step(
+                st.velocities,
+                v_bar,
+                n,
+                rate,
+                cfg.dynamics.dt,
+                cfg.dynamics.max_step_fraction * self.diameter,
+            )
         dx, v = integrate_drag(st.velocities, v_bar, n, rate, dt)
         mean_dx = dx.mean(axis=0)
-        contact = resolve_contacts(st.positions, dx - mean_dx, self.diameter, self.lx, self.y_bounds)
-        v = remove_approach_velocity(v, st.positions + contact.dx, contact.pairs, contact.normals,
-                                     diameter=self.diameter, lx=self.lx, y_bounds=self.y_bounds,
-                                     frame_velocity=v.mean(axis=0))
+        contact = resolve_contacts(
+            st.positions, dx - mean_dx, self.diameter, self.lx, self.y_bounds
+        )
+        v = remove_approach_velocity(
+            v,
+            st.positions + contact.dx,
+            contact.pairs,
+            contact.normals,
+            diameter=self.diameter,
+            lx=self.lx,
+            y_bounds=self.y_bounds,
+            frame_velocity=v.mean(axis=0),
+        )
         new = st.positions + contact.dx
         new[:, 0] %= self.lx
         measure = self.monitor.update(contact.dx)
@@ -165,8 +203,11 @@ class Simulation:
     def is_steady(self) -> bool:
         return self.monitor.is_steady
 
-    def run(self, on_step: Callable[[Simulation, StepDiagnostics], None] | None = None,
-            should_checkpoint: Callable[[Simulation], None] | None = None) -> str:
+    def run(
+        self,
+        on_step: Callable[[Simulation, StepDiagnostics], None] | None = None,
+        should_checkpoint: Callable[[Simulation], None] | None = None,
+    ) -> str:
         """Step until steady or ``max_steps``; returns ``'steady'`` or ``'step cap'``."""
         cfg = self.config
         while self.state.step < cfg.run.max_steps:
@@ -183,10 +224,13 @@ class Simulation:
     def checkpoint_arrays(self) -> dict[str, np.ndarray]:
         st, tri = self.state, self.triangulation
         arrays = {
-            "step": np.array(st.step), "time": np.array(st.time),
-            "positions": st.positions, "velocities": st.velocities,
+            "step": np.array(st.step),
+            "time": np.array(st.time),
+            "positions": st.positions,
+            "velocities": st.velocities,
             "com_displacement": st.com_displacement,
-            "diameter": np.array(self.diameter), "box": np.array([self.lx, self.ly]),
+            "diameter": np.array(self.diameter),
+            "box": np.array([self.lx, self.ly]),
             "monitor": self.monitor.state_array(),
         }
         for f in dataclasses.fields(tri):
@@ -196,13 +240,20 @@ class Simulation:
         return arrays
 
     @classmethod
-    def from_checkpoint(cls, config: SimulationConfig, arrays: dict[str, np.ndarray],
-                        curve: PermeabilityCurve | None = None) -> Simulation:
+    def from_checkpoint(
+        cls,
+        config: SimulationConfig,
+        arrays: dict[str, np.ndarray],
+        curve: PermeabilityCurve | None = None,
+    ) -> Simulation:
         try:
-            state = NetworkState(step=int(arrays["step"]), time=float(arrays["time"]),
-                                 positions=arrays["positions"].copy(),
-                                 velocities=arrays["velocities"].copy(),
-                                 com_displacement=arrays["com_displacement"].copy())
+            state = NetworkState(
+                step=int(arrays["step"]),
+                time=float(arrays["time"]),
+                positions=arrays["positions"].copy(),
+                velocities=arrays["velocities"].copy(),
+                com_displacement=arrays["com_displacement"].copy(),
+            )
             tri_kwargs = {}
             for f in dataclasses.fields(PeriodicTriangulation):
                 value = arrays["tri_" + f.name]
@@ -234,4 +285,4 @@ def stokes_time(config: SimulationConfig) -> float:
     return 1.0 / config.drag_rate
 
 
-_ = (math, Path)
+

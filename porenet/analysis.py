@@ -1,0 +1,630 @@
+"""Analysis of grain configurations: touching pairs, angle histograms, κ(φ) fit (SI units).
+
+Everything here is a pure function of arrays; results are frozen dataclasses. Conventions:
+
+* ``positions`` is an (N, 2) float64 array of grain centres in metres; every grain has the same
+  diameter ``d`` (m). x is periodic with period ``lx`` (m); y is bounded (the flow runs along −y).
+* Angles are in degrees. The angle α of a pair is the angle between the line joining the two
+  centres and the x axis (orthogonal to the flow), taken modulo 180°, so α ∈ [0°, 180°):
+  α = 0° is a pair side by side across the flow, α = 90° a pair aligned with the flow.
+  The periodic minimum image is used in x.
+* A pair "touches" when its periodic centre distance is ≤ d·(1 + δ). In the simulation grains
+  in contact sit at a distance d (up to the 1e-9·d overlap tolerance), so δ only decides how
+  close a *near* contact must be to count; :func:`delta_sensitivity` tabulates its effect.
+
+Statistics over realizations (Section III of the paper, Fig. 7): :func:`mean_histogram` averages
+N(α) over realizations and gives standard errors of the mean (sample standard deviation with
+ddof = 1 divided by √R). :func:`histogram_peaks` locates the main maxima of the averaged profile
+after a circular Gaussian smoothing (α is periodic with period 180°) and, by default, folds the
+profile with the symmetry α ↔ 180° − α (the flow is symmetric under x → −x).
+
+The permeability fit κ/κ0 = (a + b ln φ)⁻¹ (Fig. 8) is :func:`fit_inverse_log`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import curve_fit
+from scipy.signal import find_peaks
+from scipy.spatial import cKDTree
+
+from porenet.errors import InputError, require, require_range
+from porenet.params import area_fraction, slab_porosity
+
+__all__ = [
+    "DEFAULT_DELTA",
+    "DEFAULT_SMOOTH_DEG",
+    "DeltaRow",
+    "DeltaSensitivity",
+    "HistogramPeaks",
+    "HistogramStats",
+    "InverseLogFit",
+    "PAPER_FIT_A",
+    "PAPER_FIT_B",
+    "THRESHOLD_RTOL",
+    "angle_bin_edges",
+    "angle_histogram",
+    "contact_number",
+    "delta_sensitivity",
+    "fit_inverse_log",
+    "histogram_peaks",
+    "inverse_log_model",
+    "mean_histogram",
+    "pair_angles",
+    "porosity",
+    "porosity_area_fraction",
+    "touching_pairs",
+]
+
+#: default relative touching tolerance δ (pairs with distance ≤ d·(1 + δ) touch)
+DEFAULT_DELTA = 0.01
+#: relative slack added to the threshold d·(1 + δ) so that a pair exactly at it is not lost to
+#: rounding in the distance computation
+THRESHOLD_RTOL = 1e-12
+#: default standard deviation (degrees) of the circular Gaussian smoothing in histogram_peaks
+DEFAULT_SMOOTH_DEG = 5.0
+#: the paper's fit κ/κ0 = (a + b ln φ)⁻¹ (Fig. 8 caption)
+PAPER_FIT_A = -0.21
+PAPER_FIT_B = -1.01
+
+
+# --------------------------------------------------------------------------------------------
+# validation helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _as_positions(positions: ArrayLike) -> NDArray[np.float64]:
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 2:
+        raise InputError(f"positions must have shape (N, 2); got {pos.shape}")
+    require(bool(np.all(np.isfinite(pos))), "positions must be finite (found NaN or inf)")
+    return pos
+
+
+def _check_box(diameter: float, lx: float) -> None:
+    require_range("diameter", float(diameter), 0.0, None, low_open=True, unit="m")
+    require_range("lx", float(lx), 0.0, None, low_open=True, unit="m")
+
+
+# --------------------------------------------------------------------------------------------
+# touching pairs and their angles
+# --------------------------------------------------------------------------------------------
+
+
+def touching_pairs(
+    positions: ArrayLike, diameter: float, lx: float, delta: float = DEFAULT_DELTA
+) -> NDArray[np.intp]:
+    """Pairs (i, j), i < j, of grains whose periodic centre distance is ≤ d·(1 + δ).
+
+    ``positions`` (N, 2) in metres, ``diameter`` d and period ``lx`` in metres, ``delta`` the
+    dimensionless tolerance δ ≥ 0. The x coordinate is periodic (minimum image), y is not.
+    Each pair is listed once, also when it touches across the periodic boundary. The threshold
+    carries a relative slack of :data:`THRESHOLD_RTOL` so that a pair exactly at d·(1 + δ) counts.
+
+    Uses :class:`scipy.spatial.cKDTree` with ``boxsize = [lx, L]`` where L exceeds the y extent
+    by more than twice the cut-off, so that no pair is found through a fictitious y image.
+    Returns a (K, 2) integer array sorted lexicographically.
+    """
+    pos = _as_positions(positions)
+    _check_box(diameter, lx)
+    require_range("delta", float(delta), 0.0, 1.0)
+    cutoff = diameter * (1.0 + delta) * (1.0 + THRESHOLD_RTOL)
+    require(
+        cutoff < 0.5 * lx,
+        f"touching cut-off d·(1+δ) = {cutoff:g} m must be < lx/2 = {0.5 * lx:g} m "
+        "(the periodic minimum image would be ambiguous)",
+    )
+    n = pos.shape[0]
+    if n < 2:
+        return np.empty((0, 2), dtype=np.intp)
+    x = np.mod(pos[:, 0], lx)
+    x[x >= lx] = 0.0  # np.mod(-tiny, lx) can round to lx itself
+    y = pos[:, 1] - pos[:, 1].min()
+    ly_box = 2.0 * (float(y.max()) + 2.0 * cutoff) + 1.0 * diameter
+    tree = cKDTree(np.column_stack([x, y]), boxsize=[lx, ly_box])
+    pairs = tree.query_pairs(cutoff, output_type="ndarray")
+    if pairs.size == 0:
+        return np.empty((0, 2), dtype=np.intp)
+    pairs = np.sort(pairs.astype(np.intp), axis=1)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return pairs[order]
+
+
+def pair_angles(positions: ArrayLike, pairs: ArrayLike, lx: float) -> NDArray[np.float64]:
+    """Angle α (degrees, in [0, 180)) of each pair's centre line against the x axis.
+
+    ``positions`` (N, 2) in metres, ``pairs`` (K, 2) grain indices, ``lx`` the x period (m).
+    The x separation uses the periodic minimum image; α = 90° is a pair aligned with the flow.
+    """
+    pos = _as_positions(positions)
+    require_range("lx", float(lx), 0.0, None, low_open=True, unit="m")
+    pr = np.asarray(pairs)
+    if pr.size == 0:
+        return np.empty(0, dtype=np.float64)
+    if pr.ndim != 2 or pr.shape[1] != 2:
+        raise InputError(f"pairs must have shape (K, 2); got {pr.shape}")
+    if not np.issubdtype(pr.dtype, np.integer):
+        raise InputError(f"pairs must be integer grain indices; got dtype {pr.dtype}")
+    if pr.min() < 0 or pr.max() >= pos.shape[0]:
+        raise InputError(f"pair indices must lie in [0, {pos.shape[0] - 1}]")
+    d = pos[pr[:, 1]] - pos[pr[:, 0]]
+    dx = d[:, 0] - lx * np.round(d[:, 0] / lx)
+    alpha = np.degrees(np.arctan2(d[:, 1], dx))
+    alpha = np.mod(alpha, 180.0)
+    alpha[alpha >= 180.0] = 0.0  # np.mod(-tiny, 180) rounds to 180
+    return alpha
+
+
+def contact_number(
+    positions: ArrayLike, diameter: float, lx: float, delta: float = DEFAULT_DELTA
+) -> float:
+    """Mean number of touching neighbours per grain, 2K/N (dimensionless)."""
+    pos = _as_positions(positions)
+    if pos.shape[0] == 0:
+        return 0.0
+    return 2.0 * touching_pairs(pos, diameter, lx, delta).shape[0] / pos.shape[0]
+
+
+def porosity(positions: ArrayLike, diameter: float, lx: float, ly: float) -> float:
+    """Slab porosity φ = 1 − N·(πd³/6)/(Lx·Ly·d) of N grains in an Lx × Ly box (DESIGN §3.1).
+
+    ``ly`` is the distance (m) between the inlet and the outlet line.
+    """
+    pos = _as_positions(positions)
+    _check_box(diameter, lx)
+    require_range("ly", float(ly), 0.0, None, low_open=True, unit="m")
+    return slab_porosity(pos.shape[0], diameter, lx, ly)
+
+
+def porosity_area_fraction(positions: ArrayLike, diameter: float, lx: float, ly: float) -> float:
+    """2D void fraction 1 − N·πd²/4/(Lx·Ly), reported beside the slab porosity."""
+    pos = _as_positions(positions)
+    _check_box(diameter, lx)
+    require_range("ly", float(ly), 0.0, None, low_open=True, unit="m")
+    return 1.0 - area_fraction(pos.shape[0], diameter, lx, ly)
+
+
+# --------------------------------------------------------------------------------------------
+# histograms
+# --------------------------------------------------------------------------------------------
+
+
+def angle_bin_edges(bins: int | ArrayLike = 36) -> NDArray[np.float64]:
+    """Bin edges (degrees): ``bins`` equal bins over [0, 180], or the given increasing edges."""
+    if np.ndim(bins) == 0:
+        nb = int(bins)  # type: ignore[arg-type]
+        require(nb >= 1 and nb == bins, f"bins = {bins!r} must be a positive integer")
+        return np.linspace(0.0, 180.0, nb + 1)
+    edges = np.asarray(bins, dtype=np.float64)
+    require(
+        edges.ndim == 1 and edges.size >= 2 and bool(np.all(np.diff(edges) > 0)),
+        "bin edges must be a 1-D strictly increasing array of at least 2 values",
+    )
+    return edges
+
+
+def angle_histogram(
+    angles: ArrayLike, bins: int | ArrayLike = 36
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Counts N(α) of ``angles`` (degrees) in ``bins``; returns ``(counts, edges)``.
+
+    As :func:`numpy.histogram`: bins are half-open [e_k, e_{k+1}) except the last, which is closed.
+    """
+    edges = angle_bin_edges(bins)
+    a = np.asarray(angles, dtype=np.float64).ravel()
+    counts, _ = np.histogram(a, bins=edges)
+    return counts.astype(np.float64), edges
+
+
+@dataclass(frozen=True)
+class HistogramStats:
+    """N(α) over R realizations (angles in degrees).
+
+    ``mean[k]`` is the mean number of pairs per realization in bin k and ``std_error[k]`` its
+    standard error (sample std with ddof = 1 over √R; NaN when R = 1).
+    ``density_mean``/``density_std_error`` are the same for the probability density
+    p(α) = N_k / (K·Δα_k) (1/degree, integrates to 1 over [0, 180) per realization); a
+    realization without pairs has no density and is left out of those two.
+    ``counts_per_realization`` is the (R, B) table, ``total_pairs`` the (R,) pair counts.
+    """
+
+    edges: NDArray[np.float64]
+    centres: NDArray[np.float64]
+    mean: NDArray[np.float64]
+    std_error: NDArray[np.float64]
+    counts_per_realization: NDArray[np.float64]
+    density_mean: NDArray[np.float64]
+    density_std_error: NDArray[np.float64]
+    total_pairs: NDArray[np.float64]
+
+    @property
+    def n_realizations(self) -> int:
+        return int(self.counts_per_realization.shape[0])
+
+    @property
+    def widths(self) -> NDArray[np.float64]:
+        return np.diff(self.edges)
+
+
+def _mean_and_se(table: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    r = table.shape[0]
+    if r == 0:
+        nan = np.full(table.shape[1], np.nan)
+        return nan, nan.copy()
+    mean = table.mean(axis=0)
+    if r == 1:
+        return mean, np.full(table.shape[1], np.nan)
+    return mean, table.std(axis=0, ddof=1) / math.sqrt(r)
+
+
+def mean_histogram(
+    angle_arrays: Sequence[ArrayLike], bins: int | ArrayLike = 36
+) -> HistogramStats:
+    """Average the angle histograms of several realizations (one array of degrees each)."""
+    require(len(angle_arrays) >= 1, "mean_histogram needs at least one realization")
+    edges = angle_bin_edges(bins)
+    table = np.vstack([angle_histogram(a, edges)[0] for a in angle_arrays])
+    totals = table.sum(axis=1)
+    mean, se = _mean_and_se(table)
+    has = totals > 0
+    dens = table[has] / (totals[has, None] * np.diff(edges)[None, :])
+    dmean, dse = _mean_and_se(dens)
+    return HistogramStats(
+        edges=edges,
+        centres=0.5 * (edges[:-1] + edges[1:]),
+        mean=mean,
+        std_error=se,
+        counts_per_realization=table,
+        density_mean=dmean,
+        density_std_error=dse,
+        total_pairs=totals,
+    )
+
+
+@dataclass(frozen=True)
+class HistogramPeaks:
+    """Main maxima of an averaged N(α) profile, highest first (angles in degrees).
+
+    ``angles`` are located to sub-bin precision by a parabola through the smoothed profile at
+    the maximum bin and its two neighbours; ``heights`` and ``prominences`` are in the units of
+    the profile used (counts per realization, or 1/degree for the density); with ``folded`` the
+    angles lie in [0, 90] and represent the pair {α, 180° − α}.
+    """
+
+    angles: NDArray[np.float64]
+    heights: NDArray[np.float64]
+    prominences: NDArray[np.float64]
+    folded: bool
+    smooth_deg: float
+    profile: NDArray[np.float64]
+    centres: NDArray[np.float64]
+
+
+def _circular_gaussian(values: NDArray[np.float64], sigma_bins: float) -> NDArray[np.float64]:
+    if sigma_bins <= 0.0:
+        return values.copy()
+    nb = values.size
+    half = min(int(math.ceil(4.0 * sigma_bins)), nb)
+    k = np.arange(-half, half + 1)
+    w = np.exp(-0.5 * (k / sigma_bins) ** 2)
+    w /= w.sum()
+    out = np.zeros_like(values)
+    for kk, ww in zip(k, w, strict=True):
+        out += ww * np.roll(values, kk)
+    return out
+
+
+def histogram_peaks(
+    stats: HistogramStats,
+    *,
+    fold: bool = True,
+    smooth_deg: float = DEFAULT_SMOOTH_DEG,
+    min_prominence: float = 0.1,
+    max_peaks: int | None = None,
+    density: bool = False,
+) -> HistogramPeaks:
+    """Locations (degrees) of the main maxima of the averaged angle histogram.
+
+    Method (documented in ``docs/analysis.md``):
+
+    1. take the mean profile (counts per realization, or the density with ``density=True``);
+       the bins must be equal and cover [0°, 180°] exactly;
+    2. smooth it with a circular Gaussian of standard deviation ``smooth_deg`` degrees (α is
+       periodic with period 180°; ``smooth_deg = 0`` disables the smoothing);
+    3. with ``fold`` symmetrise it, p(α) ← (p(α) + p(180° − α))/2, which needs bins symmetric
+       about 90° (true for equal bins over [0, 180]);
+    4. find the local maxima on the periodic profile whose prominence is at least
+       ``min_prominence`` × the profile's maximum (scipy.signal.find_peaks on three periods);
+    5. refine each to sub-bin precision with a parabola through its bin and the two neighbours;
+       with ``fold`` report α ∈ [0, 90] (the mirror maxima are dropped).
+
+    Returns at most ``max_peaks`` peaks, highest first.
+    """
+    edges = stats.edges
+    widths = np.diff(edges)
+    require(
+        abs(edges[0]) < 1e-9 and abs(edges[-1] - 180.0) < 1e-9,
+        "histogram_peaks needs bins covering [0, 180] degrees exactly",
+    )
+    require(
+        bool(np.allclose(widths, widths[0], rtol=1e-9, atol=0.0)),
+        "histogram_peaks needs equal bins",
+    )
+    require_range("smooth_deg", float(smooth_deg), 0.0, 90.0, unit="deg")
+    require_range("min_prominence", float(min_prominence), 0.0, 1.0)
+    width = float(widths[0])
+    prof = np.array(stats.density_mean if density else stats.mean, dtype=np.float64)
+    prof = np.where(np.isfinite(prof), prof, 0.0)
+    prof = _circular_gaussian(prof, smooth_deg / width)
+    if fold:
+        prof = 0.5 * (prof + prof[::-1])
+    nb = prof.size
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    empty = np.empty(0, dtype=np.float64)
+    top = float(prof.max()) if nb else 0.0
+    if nb < 3 or top <= 0.0 or float(np.ptp(prof)) <= 1e-14 * top:
+        return HistogramPeaks(empty, empty, empty, fold, float(smooth_deg), prof, centres)
+    tiled = np.concatenate([prof, prof, prof])
+    idx, props = find_peaks(tiled, prominence=max(min_prominence * top, 1e-14 * top))
+    keep = (idx >= nb) & (idx < 2 * nb)
+    idx = idx[keep] - nb
+    prom = props["prominences"][keep]
+    locs = []
+    for i in idx:
+        y0, y1, y2 = prof[(i - 1) % nb], prof[i], prof[(i + 1) % nb]
+        denom = y0 - 2.0 * y1 + y2
+        off = 0.0 if denom >= 0.0 else 0.5 * (y0 - y2) / denom
+        off = float(np.clip(off, -0.5, 0.5))
+        locs.append(centres[i] + off * width)
+    ang = np.mod(np.asarray(locs, dtype=np.float64), 180.0)
+    ang[ang >= 180.0 - 1e-9] = 0.0
+    heights = prof[idx]
+    if fold:
+        # keep one of each mirror pair: α in [0, 90]
+        sel = ang <= 90.0 + 1e-9
+        ang, heights, prom = np.minimum(ang[sel], 90.0), heights[sel], prom[sel]
+        ang = np.round(ang, 12)
+        _, first = np.unique(ang, return_index=True)
+        ang, heights, prom = ang[first], heights[first], prom[first]
+    order = np.argsort(-heights, kind="stable")
+    if max_peaks is not None:
+        order = order[: int(max_peaks)]
+    return HistogramPeaks(
+        angles=ang[order],
+        heights=heights[order],
+        prominences=prom[order],
+        folded=fold,
+        smooth_deg=float(smooth_deg),
+        profile=prof,
+        centres=centres,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# sensitivity to the touching tolerance
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DeltaRow:
+    """One δ of :func:`delta_sensitivity` (pairs per realization, angles in degrees)."""
+
+    delta: float
+    mean_pairs: float
+    std_error_pairs: float
+    contact_number: float
+    peak_angles: tuple[float, ...]
+    peak_heights: tuple[float, ...]
+    stats: HistogramStats
+
+
+@dataclass(frozen=True)
+class DeltaSensitivity:
+    """Table of peak positions and pair counts against the touching tolerance δ."""
+
+    rows: tuple[DeltaRow, ...]
+
+    def to_markdown(self) -> str:
+        """A Markdown table: δ, pairs per realization ± s.e., contact number, peaks (°)."""
+        lines = [
+            "| δ | pairs / realization | contact number 2K/N | peaks α (°) |",
+            "| ---: | ---: | ---: | :--- |",
+        ]
+        for r in self.rows:
+            se = "" if not np.isfinite(r.std_error_pairs) else f" ± {r.std_error_pairs:.1f}"
+            peaks = ", ".join(f"{a:.1f}" for a in r.peak_angles) or "—"
+            lines.append(
+                f"| {r.delta:g} | {r.mean_pairs:.1f}{se} | {r.contact_number:.3f} | {peaks} |"
+            )
+        return "\n".join(lines)
+
+
+def delta_sensitivity(
+    positions_list: Sequence[ArrayLike],
+    diameter: float,
+    lx: float,
+    deltas: Sequence[float],
+    bins: int | ArrayLike = 36,
+    *,
+    fold: bool = True,
+    smooth_deg: float = DEFAULT_SMOOTH_DEG,
+    min_prominence: float = 0.1,
+    max_peaks: int | None = 3,
+) -> DeltaSensitivity:
+    """Histogram peaks and pair counts for several touching tolerances δ.
+
+    ``positions_list`` holds one (N, 2) array (m) per realization, all with the same ``diameter``
+    and period ``lx`` (m). For each δ the angle histograms are averaged over the realizations
+    (:func:`mean_histogram`) and their peaks located (:func:`histogram_peaks` with the given
+    options).
+    """
+    require(len(positions_list) >= 1, "delta_sensitivity needs at least one realization")
+    require(len(deltas) >= 1, "delta_sensitivity needs at least one delta")
+    pos_list = [_as_positions(p) for p in positions_list]
+    rows = []
+    for delta in deltas:
+        angle_arrays = []
+        counts = []
+        cn = []
+        for pos in pos_list:
+            pairs = touching_pairs(pos, diameter, lx, delta)
+            angle_arrays.append(pair_angles(pos, pairs, lx))
+            counts.append(pairs.shape[0])
+            cn.append(2.0 * pairs.shape[0] / pos.shape[0] if pos.shape[0] else 0.0)
+        stats = mean_histogram(angle_arrays, bins)
+        peaks = histogram_peaks(
+            stats,
+            fold=fold,
+            smooth_deg=smooth_deg,
+            min_prominence=min_prominence,
+            max_peaks=max_peaks,
+        )
+        c = np.asarray(counts, dtype=np.float64)
+        se = float(c.std(ddof=1) / math.sqrt(c.size)) if c.size > 1 else float("nan")
+        rows.append(
+            DeltaRow(
+                delta=float(delta),
+                mean_pairs=float(c.mean()),
+                std_error_pairs=se,
+                contact_number=float(np.mean(cn)),
+                peak_angles=tuple(float(a) for a in peaks.angles),
+                peak_heights=tuple(float(h) for h in peaks.heights),
+                stats=stats,
+            )
+        )
+    return DeltaSensitivity(rows=tuple(rows))
+
+
+# --------------------------------------------------------------------------------------------
+# κ/κ0 = (a + b ln φ)^-1
+# --------------------------------------------------------------------------------------------
+
+
+def inverse_log_model(phi: ArrayLike, a: float, b: float) -> NDArray[np.float64]:
+    """κ/κ0 = 1 / (a + b ln φ) (dimensionless), the paper's Fig. 8 form."""
+    return 1.0 / (a + b * np.log(np.asarray(phi, dtype=np.float64)))
+
+
+@dataclass(frozen=True)
+class InverseLogFit:
+    """Fit of κ/κ0 = (a + b ln φ)⁻¹.
+
+    ``a_err``/``b_err`` are standard errors (square roots of the diagonal of ``cov``);
+    ``residuals`` are κ/κ0 − model in κ space; ``phi_divergence`` = exp(−a/b) is the porosity
+    where the model diverges, ``phi_divergence_err`` its first-order (delta-method) error.
+    ``chi2_reduced`` is Σ(r/σ)²/(n − 2) with the σ used in the fit (σ = 1 when none was given).
+    ``method`` is "linear" or "nonlinear", ``absolute_sigma`` tells whether ``cov`` was scaled.
+    """
+
+    a: float
+    b: float
+    a_err: float
+    b_err: float
+    cov: NDArray[np.float64]
+    residuals: NDArray[np.float64]
+    phi_divergence: float
+    phi_divergence_err: float
+    chi2_reduced: float
+    method: str
+    absolute_sigma: bool
+    n: int
+
+    def __call__(self, phi: ArrayLike) -> NDArray[np.float64]:
+        """The fitted κ/κ0 at porosity ``phi``."""
+        return inverse_log_model(phi, self.a, self.b)
+
+
+def fit_inverse_log(
+    phi: ArrayLike,
+    kappa_ratio: ArrayLike,
+    sigma: ArrayLike | None = None,
+    *,
+    method: Literal["linear", "nonlinear"] = "linear",
+    absolute_sigma: bool | None = None,
+) -> InverseLogFit:
+    """Fit κ/κ0 = (a + b ln φ)⁻¹ to measured ``kappa_ratio`` at porosities ``phi``.
+
+    ``sigma`` are the standard errors of ``kappa_ratio`` (same units, dimensionless).
+
+    * ``method="linear"`` (default): weighted linear least squares on y = κ0/κ = a + b ln φ,
+      with the errors propagated to first order, σ_y = σ/κ². Closed form; exact for noiseless
+      data. Its weights are exact for small relative errors.
+    * ``method="nonlinear"``: :func:`scipy.optimize.curve_fit` in κ space (Levenberg–Marquardt),
+      started from the linear solution; preferable when the relative errors are large.
+
+    The covariance is the inverse normal matrix. With ``absolute_sigma`` (default: True when
+    ``sigma`` is given) it is used as it is: ``sigma`` are taken as true standard deviations.
+    Otherwise (always when ``sigma`` is None) it is scaled by the reduced χ² of the residuals, as
+    curve_fit does by default. Needs n ≥ 2 points (n ≥ 3 for a scaled covariance, else NaN).
+    """
+    p = np.asarray(phi, dtype=np.float64).ravel()
+    k = np.asarray(kappa_ratio, dtype=np.float64).ravel()
+    require(p.size == k.size, f"phi ({p.size}) and kappa_ratio ({k.size}) differ in length")
+    require(p.size >= 2, f"fit_inverse_log needs at least 2 points; got {p.size}")
+    require(bool(np.all(np.isfinite(p)) and np.all(np.isfinite(k))), "phi, kappa must be finite")
+    require(bool(np.all((p > 0) & (p < 1))), "porosities must lie in (0, 1)")
+    require(bool(np.all(k > 0)), "kappa_ratio must be > 0")
+    if sigma is None:
+        s = None
+        absolute = False
+    else:
+        s = np.broadcast_to(np.asarray(sigma, dtype=np.float64).ravel(), k.shape).copy()
+        require(bool(np.all(np.isfinite(s) & (s > 0))), "sigma must be finite and > 0")
+        absolute = True if absolute_sigma is None else bool(absolute_sigma)
+    require(method in ("linear", "nonlinear"), f"method = {method!r}: allowed linear, nonlinear")
+    n = p.size
+    lnp = np.log(p)
+    design = np.column_stack([np.ones(n), lnp])
+    y = 1.0 / k
+    sy = np.ones(n) if s is None else s / k**2
+    aw = design / sy[:, None]
+    coef, *_ = np.linalg.lstsq(aw, y / sy, rcond=None)
+    a, b = float(coef[0]), float(coef[1])
+    cov = np.linalg.inv(aw.T @ aw)
+    if method == "linear":
+        r_fit = (y - design @ coef) / sy
+    else:
+        popt, pcov = curve_fit(
+            inverse_log_model,
+            p,
+            k,
+            p0=[a, b],
+            sigma=s,
+            absolute_sigma=True,
+            maxfev=10000,
+        )
+        a, b = float(popt[0]), float(popt[1])
+        cov = np.asarray(pcov, dtype=np.float64)
+        r_fit = (k - inverse_log_model(p, a, b)) / (1.0 if s is None else s)
+    dof = n - 2
+    chi2r = float(np.sum(r_fit**2) / dof) if dof > 0 else float("nan")
+    if not absolute:
+        cov = cov * chi2r if dof > 0 else np.full((2, 2), np.nan)
+    a_err, b_err = (float(math.sqrt(v)) if v >= 0 else float("nan") for v in np.diag(cov))
+    if b != 0.0:
+        phid = math.exp(-a / b)
+        grad = np.array([-1.0 / b, a / b**2]) * phid
+        var = float(grad @ cov @ grad)
+        phid_err = math.sqrt(var) if var >= 0 else float("nan")
+    else:
+        phid, phid_err = float("inf"), float("nan")
+    return InverseLogFit(
+        a=a,
+        b=b,
+        a_err=a_err,
+        b_err=b_err,
+        cov=cov,
+        residuals=k - inverse_log_model(p, a, b),
+        phi_divergence=phid,
+        phi_divergence_err=phid_err,
+        chi2_reduced=chi2r,
+        method=method,
+        absolute_sigma=absolute,
+        n=n,
+    )
