@@ -47,6 +47,7 @@ __all__ = [
     "InverseLogFit",
     "PAPER_FIT_A",
     "PAPER_FIT_B",
+    "PeakUncertainty",
     "THRESHOLD_RTOL",
     "angle_bin_edges",
     "angle_histogram",
@@ -54,9 +55,11 @@ __all__ = [
     "delta_sensitivity",
     "fit_inverse_log",
     "histogram_peaks",
+    "histogram_stats_from_counts",
     "inverse_log_model",
     "mean_histogram",
     "pair_angles",
+    "peak_uncertainty",
     "porosity",
     "porosity_area_fraction",
     "touching_pairs",
@@ -195,12 +198,22 @@ def porosity_area_fraction(positions: ArrayLike, diameter: float, lx: float, ly:
 # --------------------------------------------------------------------------------------------
 
 
-def angle_bin_edges(bins: int | ArrayLike = 36) -> NDArray[np.float64]:
-    """Bin edges (degrees): ``bins`` equal bins over [0, 180], or the given increasing edges."""
+def angle_bin_edges(bins: int | ArrayLike = 36, *, centred: bool = True) -> NDArray[np.float64]:
+    """Bin edges (degrees) for angle histograms.
+
+    An integer ``bins`` gives that many equal bins of width Δα = 180°/bins. With ``centred``
+    (default) bin k is centred on k·Δα: the edges run from −Δα/2 to 180° − Δα/2 and the first bin
+    wraps across 0° ≡ 180°, so the special directions 0° (across the flow) and 90° (along it,
+    for an even number of bins) fall on bin centres instead of bin edges. Without ``centred`` the
+    edges run from 0° to 180°. An array ``bins`` is used as the edges as it is.
+    """
     if np.ndim(bins) == 0:
         nb = int(bins)  # type: ignore[arg-type]
         require(nb >= 1 and nb == bins, f"bins = {bins!r} must be a positive integer")
-        return np.linspace(0.0, 180.0, nb + 1)
+        edges = np.linspace(0.0, 180.0, nb + 1)
+        if centred:
+            edges -= 0.5 * 180.0 / nb
+        return edges
     edges = np.asarray(bins, dtype=np.float64)
     require(
         edges.ndim == 1 and edges.size >= 2 and bool(np.all(np.diff(edges) > 0)),
@@ -209,15 +222,28 @@ def angle_bin_edges(bins: int | ArrayLike = 36) -> NDArray[np.float64]:
     return edges
 
 
+def _spans_period(edges: NDArray[np.float64]) -> bool:
+    return abs(edges[-1] - edges[0] - 180.0) < 1e-9
+
+
 def angle_histogram(
-    angles: ArrayLike, bins: int | ArrayLike = 36
+    angles: ArrayLike, bins: int | ArrayLike = 36, *, centred: bool = True
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Counts N(α) of ``angles`` (degrees) in ``bins``; returns ``(counts, edges)``.
 
-    As :func:`numpy.histogram`: bins are half-open [e_k, e_{k+1}) except the last, which is closed.
+    ``bins`` and ``centred`` as in :func:`angle_bin_edges`. When the edges span exactly one
+    period (180°) the angles are first mapped periodically into [e_0, e_0 + 180°), so every
+    angle is counted once; bins are half-open [e_k, e_{k+1}). Otherwise as
+    :func:`numpy.histogram` (angles outside the edges are not counted).
     """
-    edges = angle_bin_edges(bins)
+    edges = angle_bin_edges(bins, centred=centred)
     a = np.asarray(angles, dtype=np.float64).ravel()
+    if _spans_period(edges):
+        e0 = edges[0]
+        a = e0 + np.mod(a - e0, 180.0)
+        a = np.where(a >= e0 + 180.0, e0, a)
+        ok = a < edges[-1]  # rounding: a value just below e0 + 180 that np.histogram would close
+        a = np.where(ok, a, e0)
     counts, _ = np.histogram(a, bins=edges)
     return counts.astype(np.float64), edges
 
@@ -264,12 +290,27 @@ def _mean_and_se(table: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArr
 
 
 def mean_histogram(
-    angle_arrays: Sequence[ArrayLike], bins: int | ArrayLike = 36
+    angle_arrays: Sequence[ArrayLike], bins: int | ArrayLike = 36, *, centred: bool = True
 ) -> HistogramStats:
-    """Average the angle histograms of several realizations (one array of degrees each)."""
+    """Average the angle histograms of several realizations (one array of degrees each).
+
+    ``bins`` and ``centred`` as in :func:`angle_bin_edges` (default: 36 bins of 5° centred on
+    multiples of 5°, the first wrapping across 0° ≡ 180°).
+    """
     require(len(angle_arrays) >= 1, "mean_histogram needs at least one realization")
-    edges = angle_bin_edges(bins)
+    edges = angle_bin_edges(bins, centred=centred)
     table = np.vstack([angle_histogram(a, edges)[0] for a in angle_arrays])
+    return histogram_stats_from_counts(edges, table)
+
+
+def histogram_stats_from_counts(edges: ArrayLike, counts: ArrayLike) -> HistogramStats:
+    """:class:`HistogramStats` from an (R, B) table of counts per realization and B + 1 edges."""
+    edges = np.asarray(edges, dtype=np.float64)
+    table = np.atleast_2d(np.asarray(counts, dtype=np.float64))
+    require(
+        table.ndim == 2 and table.shape[1] == edges.size - 1 and table.shape[0] >= 1,
+        f"counts must have shape (R >= 1, {edges.size - 1}); got {table.shape}",
+    )
     totals = table.sum(axis=1)
     mean, se = _mean_and_se(table)
     has = totals > 0
@@ -334,11 +375,11 @@ def histogram_peaks(
     Method (documented in ``docs/analysis.md``):
 
     1. take the mean profile (counts per realization, or the density with ``density=True``);
-       the bins must be equal and cover [0°, 180°] exactly;
+       the bins must be equal and span one period (180°), e.g. :func:`angle_bin_edges`;
     2. smooth it with a circular Gaussian of standard deviation ``smooth_deg`` degrees (α is
        periodic with period 180°; ``smooth_deg = 0`` disables the smoothing);
-    3. with ``fold`` symmetrise it, p(α) ← (p(α) + p(180° − α))/2, which needs bins symmetric
-       about 90° (true for equal bins over [0, 180]);
+    3. with ``fold`` symmetrise it, p(α) ← (p(α) + p(180° − α))/2, which needs bins whose
+       mirror images are bins (true for both layouts of :func:`angle_bin_edges`);
     4. find the local maxima on the periodic profile whose prominence is at least
        ``min_prominence`` × the profile's maximum (scipy.signal.find_peaks on three periods);
     5. refine each to sub-bin precision with a parabola through its bin and the two neighbours;
@@ -349,8 +390,9 @@ def histogram_peaks(
     edges = stats.edges
     widths = np.diff(edges)
     require(
-        abs(edges[0]) < 1e-9 and abs(edges[-1] - 180.0) < 1e-9,
-        "histogram_peaks needs bins covering [0, 180] degrees exactly",
+        _spans_period(edges),
+        f"histogram_peaks needs bins spanning one period (180 degrees); got "
+        f"[{edges[0]:g}, {edges[-1]:g}]",
     )
     require(
         bool(np.allclose(widths, widths[0], rtol=1e-9, atol=0.0)),
@@ -359,19 +401,26 @@ def histogram_peaks(
     require_range("smooth_deg", float(smooth_deg), 0.0, 90.0, unit="deg")
     require_range("min_prominence", float(min_prominence), 0.0, 1.0)
     width = float(widths[0])
+    nb = widths.size
     prof = np.array(stats.density_mean if density else stats.mean, dtype=np.float64)
     prof = np.where(np.isfinite(prof), prof, 0.0)
     prof = _circular_gaussian(prof, smooth_deg / width)
     if fold:
-        prof = 0.5 * (prof + prof[::-1])
-    nb = prof.size
+        # mirror α → 180° − α maps bin k onto bin (−k − 1 − 2·e0/Δα) mod nb
+        shift = 2.0 * edges[0] / width
+        require(
+            abs(shift - round(shift)) < 1e-6,
+            "fold needs bins symmetric about 90 degrees (2·e0/Δα must be an integer)",
+        )
+        mirror = np.mod(-np.arange(nb) - 1 - int(round(shift)), nb)
+        prof = 0.5 * (prof + prof[mirror])
     centres = 0.5 * (edges[:-1] + edges[1:])
     empty = np.empty(0, dtype=np.float64)
     top = float(prof.max()) if nb else 0.0
-    if nb < 3 or top <= 0.0 or float(np.ptp(prof)) <= 1e-14 * top:
+    if nb < 3 or top <= 0.0 or float(np.ptp(prof)) <= 1e-12 * top:
         return HistogramPeaks(empty, empty, empty, fold, float(smooth_deg), prof, centres)
     tiled = np.concatenate([prof, prof, prof])
-    idx, props = find_peaks(tiled, prominence=max(min_prominence * top, 1e-14 * top))
+    idx, props = find_peaks(tiled, prominence=max(min_prominence * top, 1e-12 * top))
     keep = (idx >= nb) & (idx < 2 * nb)
     idx = idx[keep] - nb
     prom = props["prominences"][keep]
@@ -386,12 +435,14 @@ def histogram_peaks(
     ang[ang >= 180.0 - 1e-9] = 0.0
     heights = prof[idx]
     if fold:
-        # keep one of each mirror pair: α in [0, 90]
-        sel = ang <= 90.0 + 1e-9
-        ang, heights, prom = np.minimum(ang[sel], 90.0), heights[sel], prom[sel]
-        ang = np.round(ang, 12)
-        _, first = np.unique(ang, return_index=True)
-        ang, heights, prom = ang[first], heights[first], prom[first]
+        # represent each mirror pair {α, 180° − α} once, by the angle in [0, 90]
+        ang = np.minimum(ang, 180.0 - ang)
+        kept: list[int] = []
+        for i in np.argsort(-heights, kind="stable"):
+            if all(abs(ang[i] - ang[j]) > 1e-6 for j in kept):
+                kept.append(int(i))
+        sel = np.asarray(kept, dtype=np.intp)
+        ang, heights, prom = ang[sel], heights[sel], prom[sel]
     order = np.argsort(-heights, kind="stable")
     if max_peaks is not None:
         order = order[: int(max_peaks)]
@@ -404,6 +455,70 @@ def histogram_peaks(
         profile=prof,
         centres=centres,
     )
+
+
+@dataclass(frozen=True)
+class PeakUncertainty:
+    """Bootstrap spread of the peaks of :func:`histogram_peaks` (degrees).
+
+    ``angles`` are the peaks of the full data; ``rms[i]`` is the root-mean-square angular
+    distance between peak i and the nearest peak of a bootstrap resample (resampling whole
+    realizations with replacement), counted over the resamples where such a peak lies within
+    ``match_window``; ``detection_rate[i]`` is the fraction of resamples where one did.
+    """
+
+    angles: NDArray[np.float64]
+    rms: NDArray[np.float64]
+    detection_rate: NDArray[np.float64]
+    n_boot: int
+    match_window: float
+
+
+def _angle_distance(a: NDArray[np.float64], b: float, folded: bool) -> NDArray[np.float64]:
+    d = np.abs(np.mod(a - b + 90.0, 180.0) - 90.0)  # circular distance, period 180°
+    if folded:  # also the mirror images α → −α and α → 180° − α
+        d = np.minimum(d, np.abs(np.mod(a + b + 90.0, 180.0) - 90.0))
+    return d
+
+
+def peak_uncertainty(
+    stats: HistogramStats,
+    *,
+    n_boot: int = 400,
+    seed: int = 0,
+    match_window: float = 15.0,
+    **peak_options: object,
+) -> PeakUncertainty:
+    """Bootstrap the realizations to estimate how well each histogram peak is located.
+
+    ``peak_options`` are passed to :func:`histogram_peaks`. With R realizations there are only
+    C(2R − 1, R) distinct resamples (126 for R = 5), so the spread is a rough guide; with R = 1
+    it is NaN. ``seed`` seeds the :class:`numpy.random.Generator`.
+    """
+    require(n_boot >= 1, f"n_boot = {n_boot} is out of range: allowed [1, inf)")
+    ref = histogram_peaks(stats, **peak_options)  # type: ignore[arg-type]
+    r = stats.n_realizations
+    k = ref.angles.size
+    if r < 2 or k == 0:
+        nan = np.full(k, np.nan)
+        return PeakUncertainty(ref.angles, nan, nan.copy(), 0, float(match_window))
+    rng = np.random.default_rng(seed)
+    sq = np.zeros(k)
+    hits = np.zeros(k)
+    for _ in range(n_boot):
+        rows = rng.integers(0, r, size=r)
+        boot = histogram_stats_from_counts(stats.edges, stats.counts_per_realization[rows])
+        found = histogram_peaks(boot, **peak_options).angles  # type: ignore[arg-type]
+        if found.size == 0:
+            continue
+        for i, a in enumerate(ref.angles):
+            d = float(_angle_distance(found, float(a), ref.folded).min())
+            if d <= match_window:
+                sq[i] += d * d
+                hits[i] += 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.where(hits > 0, np.sqrt(sq / np.maximum(hits, 1)), np.nan)
+    return PeakUncertainty(ref.angles, rms, hits / n_boot, int(n_boot), float(match_window))
 
 
 # --------------------------------------------------------------------------------------------
@@ -568,14 +683,17 @@ def fit_inverse_log(
     require(p.size == k.size, f"phi ({p.size}) and kappa_ratio ({k.size}) differ in length")
     require(p.size >= 2, f"fit_inverse_log needs at least 2 points; got {p.size}")
     require(bool(np.all(np.isfinite(p)) and np.all(np.isfinite(k))), "phi, kappa must be finite")
-    require(bool(np.all((p > 0) & (p < 1))), "porosities must lie in (0, 1)")
-    require(bool(np.all(k > 0)), "kappa_ratio must be > 0")
+    bad = ~((p > 0) & (p < 1))
+    require(not bad.any(), f"porosity {p[bad][:1]} is out of range: allowed (0, 1)")
+    bad = ~(k > 0)
+    require(not bad.any(), f"kappa_ratio {k[bad][:1]} is out of range: allowed (0, inf)")
     if sigma is None:
         s = None
         absolute = False
     else:
         s = np.broadcast_to(np.asarray(sigma, dtype=np.float64).ravel(), k.shape).copy()
-        require(bool(np.all(np.isfinite(s) & (s > 0))), "sigma must be finite and > 0")
+        bad = ~(np.isfinite(s) & (s > 0))
+        require(not bad.any(), f"sigma {s[bad][:1]} is out of range: allowed (0, inf)")
         absolute = True if absolute_sigma is None else bool(absolute_sigma)
     require(method in ("linear", "nonlinear"), f"method = {method!r}: allowed linear, nonlinear")
     n = p.size

@@ -105,8 +105,10 @@ class NetworkParams:
 class FlowParams:
     """Pressure drop Δp (Pa) between inlet (top) and outlet (bottom) and the linear solver.
 
-    ``backend``: ``petsc`` (CG + GAMG through petsc4py, the default) or ``scipy`` (sparse
-    Cholesky/LU, the independent cross-check). ``rtol`` is the Krylov relative tolerance.
+    ``backend``: ``petsc`` (CG through petsc4py, preconditioned by a lagged exact Cholesky
+    factorisation and warm-started; the default) or ``scipy`` (sparse LU each solve, the
+    independent cross-check). ``rtol`` is the relative mass-conservation tolerance: a solve
+    stops when the pore residual is below rtol·Q_total (see docs/flow.md).
     """
 
     pressure_drop: float = 1.0

@@ -1,0 +1,724 @@
+"""Pressure field of the pore network: conductances, assembly and the PETSc/scipy solves.
+
+The network (DESIGN §3.4) has T pores (the Delaunay triangles) and E throats (the edges). A
+throat joins two pores, or a pore and a reservoir: ``INLET`` (top line, p_in) or ``OUTLET``
+(bottom line, p_out). Mass conservation at every pore (the paper's eq. 2),
+
+    Σ_j g_ij (p_i − p_j) = 0,    g = w·d·κ(w/d) / (μ·l)   [m³/(Pa·s)],
+
+is a graph Laplacian L p = b once the reservoir pressures are moved to the right-hand side:
+for a throat between pore i and a reservoir at p_r, L_ii += g and b_i += g·p_r. L is
+symmetric positive definite exactly when every connected group of pores touches a reservoir;
+:class:`PressureSolver` checks that whenever the topology changes and raises
+:class:`~porenet.errors.SolverError` otherwise (an undetermined pressure is never returned).
+
+Solvers (``PressureSolver(backend=...)``):
+
+``petsc`` (default)
+    Conjugate gradients through petsc4py, convergence ‖b − L p‖₂ ≤ rtol·‖b‖₂ (true, not
+    preconditioned, residual; rtol from :class:`~porenet.params.FlowParams`, default 1e-12).
+    The preconditioner is by default an exact sparse Cholesky factorisation (PETSc's own,
+    nested-dissection ordering; available on the Debian and the PyPI-wheel PETSc alike),
+    *lagged*: it is built from the matrix of some earlier step and kept while CG converges in
+    few iterations. Because CG iterates to the stated tolerance on the *current* matrix, a
+    lagged preconditioner changes only the cost, never the answer. The factorisation is
+    refreshed when a solve needed more than ``refresh_iterations`` iterations (or failed).
+    Each solve starts from the previous pressure (warm start), so a step in which grains move
+    little costs a few CG iterations. ``pc="gamg"`` and ``pc="icc"`` are alternatives.
+``scipy``
+    The independent cross-check: ``scipy.sparse.linalg.splu`` (SuperLU, symmetric mode,
+    minimum-degree ordering of LᵀL+L) refactorised at each solve; exact to round-off.
+
+Reuse: the sparsity pattern, the map from throat conductances to matrix entries and the PETSc
+matrices are rebuilt only when ``throats.pores`` changes. When only values change, the
+matrix entries are overwritten in place (one sparse product). After a topology change with
+the same number of pores the lagged preconditioner of the old pattern is kept as well.
+
+Units: SI throughout (m, Pa, Pa·s, m³/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from porenet.errors import InputError, SolverError, require
+
+#: reservoir markers in ``Throats.pores`` (must equal ``porenet.throats.INLET/OUTLET``)
+INLET = -1
+OUTLET = -2
+
+_BACKENDS = ("petsc", "scipy")
+_PCS = ("cholesky", "gamg", "icc")
+
+
+class ThroatsLike(Protocol):
+    """What the flow needs from ``porenet.throats.Throats``."""
+
+    pores: np.ndarray  # (E, 2) int: pore index or INLET / OUTLET
+    width: np.ndarray  # (E,) m
+    length: np.ndarray  # (E,) m
+    direction: np.ndarray  # (E, 2) unit vector from pores[:, 0] towards pores[:, 1]
+
+
+# --------------------------------------------------------------------------------------------
+# conductance
+
+
+def throat_conductance(
+    width: np.ndarray,
+    length: np.ndarray,
+    diameter: float,
+    viscosity: float,
+    curve: Any,
+) -> np.ndarray:
+    """Hydraulic conductance g = w·d·κ(w/d)/(μ·l) of each throat, m³/(Pa·s).
+
+    ``width`` w and ``length`` l in m (arrays of shape (E,)), ``diameter`` d in m,
+    ``viscosity`` μ in Pa·s, ``curve`` a :class:`~porenet.curve.PermeabilityCurve` (κ from its
+    monotone interpolant). Raises :class:`InputError` for w/d < 1 (overlapping grains) or a
+    non-positive length.
+    """
+    w = np.asarray(width, dtype=float)
+    ln = np.asarray(length, dtype=float)
+    if not ln.size or not ln.min() > 0.0:
+        if ln.size:
+            i = int(np.argmin(np.where(np.isnan(ln), -np.inf, ln)))
+            raise InputError(
+                f"throat {i} has length l = {ln[i]!r} m: allowed (0, inf) (degenerate pore pair)"
+            )
+        return np.zeros(0)
+    kappa = curve.kappa_over_d2(w / diameter) * (diameter * diameter)
+    return w * diameter * kappa / (viscosity * ln)
+
+
+# --------------------------------------------------------------------------------------------
+# results
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare fields explicitly
+class FlowSolution:
+    """The solved flow (SI units).
+
+    pressure        (T,) pore pressures, Pa
+    throat_flow     (E,) Q, m³/s, positive from ``pores[:, 0]`` to ``pores[:, 1]``
+    throat_velocity (E, 2) v_f = Q/(w·d)·direction: magnitude |Q|/(w·d), m/s, pointing from
+                    the upstream to the downstream end (DESIGN §3.5)
+    inlet_flow      total flow leaving the inlet reservoir into the network, m³/s
+    outlet_flow     total flow entering the outlet reservoir, m³/s
+    kappa_macro     μ·Q·ly/(lx·d·Δp), m², with Q the mean of inlet and outlet flow
+    iterations      Krylov iterations of this solve (0 for a direct solve)
+    backend         "petsc" or "scipy"
+    refreshed       whether the preconditioner/factorisation was (re)built in this solve
+    rel_residual    ‖b − L p‖₂ / Q_total: a bound on every pore's mass imbalance relative
+                    to the total flow (the solver's convergence measure, ≤ rtol)
+    """
+
+    pressure: np.ndarray
+    throat_flow: np.ndarray
+    throat_velocity: np.ndarray
+    inlet_flow: float
+    outlet_flow: float
+    kappa_macro: float
+    iterations: int
+    backend: str
+    refreshed: bool = False
+    rel_residual: float = 0.0
+
+
+def pore_mass_balance(throats: ThroatsLike, flow: FlowSolution, n_pores: int) -> np.ndarray:
+    """Net inflow Σ Q_in − Σ Q_out at each pore (m³/s, shape (n_pores,)); zero when conserved."""
+    pores = np.asarray(throats.pores)
+    q = np.asarray(flow.throat_flow, dtype=float)
+    a, b = pores[:, 0], pores[:, 1]
+    ma, mb = a >= 0, b >= 0
+    return np.bincount(b[mb], weights=q[mb], minlength=n_pores) - np.bincount(
+        a[ma], weights=q[ma], minlength=n_pores
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# structure: everything that depends on the topology only
+
+
+class _Structure:
+    """CSR pattern of L and the linear maps conductance → matrix entries / right-hand side."""
+
+    def __init__(self, pores: np.ndarray, n_pores: int) -> None:
+        pores = np.asarray(pores)
+        require(
+            pores.ndim == 2 and pores.shape[1] == 2 and pores.shape[0] >= 1,
+            f"throats.pores must have shape (E, 2) with E >= 1, got {pores.shape}",
+        )
+        require(
+            np.issubdtype(pores.dtype, np.integer),
+            f"throats.pores must hold integers, got dtype {pores.dtype}",
+        )
+        require(
+            isinstance(n_pores, int | np.integer) and n_pores >= 1,
+            f"n_pores = {n_pores!r} is out of range: allowed integers >= 1",
+        )
+        lo, hi = int(pores.min()), int(pores.max())
+        require(
+            lo >= OUTLET and hi < n_pores,
+            f"throats.pores values span [{lo}, {hi}]: allowed pore indices [0, {n_pores - 1}] "
+            f"or the reservoir markers INLET = {INLET}, OUTLET = {OUTLET}",
+        )
+        n = int(n_pores)
+        e = pores.shape[0]
+        self.pores = pores.copy()
+        self.n = n
+        self.n_throats = e
+        a, b = pores[:, 0], pores[:, 1]
+        internal = (a >= 0) & (b >= 0) & (a != b)
+        bnd_a = (a >= 0) & (b < 0)  # pore a — reservoir b
+        bnd_b = (b >= 0) & (a < 0)  # reservoir a — pore b
+        ti = np.flatnonzero(internal)
+        ta = np.flatnonzero(bnd_a)
+        tb = np.flatnonzero(bnd_b)
+        ia = a[ti].astype(np.int64)
+        ib = b[ti].astype(np.int64)
+        m = ti.size
+        # CSR pattern: the diagonal (always present) and both off-diagonal entries of each
+        # internal throat; parallel throats share an entry
+        keys = np.concatenate([np.arange(n, dtype=np.int64) * (n + 1), ia * n + ib, ib * n + ia])
+        ukey, inverse = np.unique(keys, return_inverse=True)
+        inverse = inverse.ravel()
+        dslot = inverse[:n]
+        self.nnz = ukey.size
+        self.indices = ukey % n
+        self.indptr = np.searchsorted(ukey // n, np.arange(n + 1), side="left").astype(np.int64)
+        # data = S @ g: S (nnz × E) in CSC form, built column by column (no sorting):
+        # internal throat → +g at (a,a), (b,b), −g at (a,b), (b,a); reservoir throat → +g at (p,p)
+        counts = np.zeros(e, dtype=np.int64)
+        counts[ti] = 4
+        counts[ta] = 1
+        counts[tb] = 1
+        col_ptr = np.concatenate([[0], np.cumsum(counts)])
+        rows_s = np.empty(col_ptr[-1], dtype=np.int64)
+        vals_s = np.empty(col_ptr[-1])
+        first = col_ptr[ti]
+        rows_s[first] = dslot[ia]
+        rows_s[first + 1] = dslot[ib]
+        rows_s[first + 2] = inverse[n : n + m]
+        rows_s[first + 3] = inverse[n + m :]
+        vals_s[first] = vals_s[first + 1] = 1.0
+        vals_s[first + 2] = vals_s[first + 3] = -1.0
+        rows_s[col_ptr[ta]] = dslot[a[ta]]
+        rows_s[col_ptr[tb]] = dslot[b[tb]]
+        vals_s[col_ptr[ta]] = 1.0
+        vals_s[col_ptr[tb]] = 1.0
+        self.S = sp.csc_matrix((vals_s, rows_s, col_ptr), shape=(self.nnz, e))
+        # right-hand side: b_i = Σ g·p_r over pore i's reservoir throats
+        r_pore = np.concatenate([a[ta], b[tb]]).astype(np.int64)
+        r_thr = np.concatenate([ta, tb])
+        r_kind = np.concatenate([b[ta], a[tb]])
+        self.in_pore, self.in_thr = r_pore[r_kind == INLET], r_thr[r_kind == INLET]
+        self.out_pore, self.out_thr = r_pore[r_kind == OUTLET], r_thr[r_kind == OUTLET]
+        # inlet/outlet flow: signed indicators on the throat flow Q (from pores[:,0] to [:,1])
+        self.s_in = (a == INLET).astype(float) - (b == INLET).astype(float)
+        self.s_out = (b == OUTLET).astype(float) - (a == OUTLET).astype(float)
+        self._check_connected(r_pore)
+
+    def reservoir_coefficients(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(c_in, c_out): Σ g of each pore's inlet / outlet throats, so b = c_in·p_in + c_out·p_out."""
+        c_in = np.bincount(self.in_pore, weights=g[self.in_thr], minlength=self.n)
+        c_out = np.bincount(self.out_pore, weights=g[self.out_thr], minlength=self.n)
+        return c_in, c_out
+
+    def _check_connected(self, r_pore: np.ndarray) -> None:
+        n = self.n
+        graph = sp.csr_matrix(
+            (np.ones(self.nnz), self.indices, self.indptr), shape=(n, n)
+        )  # the pattern of L is the pore graph (plus self-loops, harmless)
+        ncomp, label = connected_components(graph, directed=False)
+        touched = np.zeros(ncomp, dtype=bool)
+        touched[label[r_pore]] = True
+        if not touched.all():
+            floating = np.flatnonzero(~touched[label])
+            groups = int((~touched).sum())
+            raise SolverError(
+                f"{floating.size} pore(s) in {groups} group(s) are connected to neither the "
+                f"inlet nor the outlet reservoir (e.g. pores {floating[:8].tolist()}): their "
+                "pressure is undetermined and the conductance matrix is singular"
+            )
+
+    def same(self, pores: np.ndarray, n_pores: int) -> bool:
+        return (
+            n_pores == self.n
+            and pores.shape == self.pores.shape
+            and np.array_equal(pores, self.pores)
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# the solver
+
+
+@dataclass
+class _PetscMatrix:
+    """A PETSc AIJ matrix and the CSR arrays it was created on (kept alive with it)."""
+
+    mat: Any
+    indptr: np.ndarray
+    indices: np.ndarray
+    vals: np.ndarray
+    shared: bool  # PETSc reads ``vals`` in place (MatCreateSeqAIJWithArrays)
+
+    def update(self, data: np.ndarray) -> None:
+        """Overwrite the values (same pattern) and mark the matrix as changed."""
+        self.vals[:] = data
+        if self.shared:
+            self.mat.stateIncrease()
+        else:
+            self.mat.setValuesCSR(self.indptr, self.indices, self.vals)
+            self.mat.assemble()
+
+
+def _import_petsc() -> Any:
+    """petsc4py's PETSc module. On the PyPI-wheel route the wheel's bootstrap package
+    ``dolfinx_solver`` must be imported first: it loads the MPI runtime (``mpi4py.MPI``)
+    that the vendored petsc4py links against (``from petsc4py import PETSc`` alone fails with
+    ``libmpi.so.12: cannot open shared object file``). It does not import dolfinx."""
+    try:
+        import dolfinx_solver  # noqa: F401  (wheel route only; orders MPI first)
+    except ImportError:
+        pass
+    try:
+        from petsc4py import PETSc
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        raise InputError(
+            "flow backend 'petsc' needs petsc4py: on Debian/Ubuntu `apt-get install "
+            "python3-petsc4py` (venv with --system-site-packages); with pip "
+            "`pip install -e .[wheels]`; or choose flow.backend = 'scipy'"
+        ) from exc
+    return PETSc
+
+
+class PressureSolver:
+    """Solves the network pressure once per time step, reusing structure and preconditioner.
+
+    One instance per run (it holds PETSc objects). ``backend``: ``"petsc"`` or ``"scipy"``;
+    ``rtol``: relative residual tolerance of CG (``FlowParams.rtol``); ``pc``: ``"cholesky"``
+    (lagged exact factorisation, default), ``"gamg"`` or ``"icc"``; ``refresh_iterations``:
+    rebuild the lagged preconditioner after a solve that needed more iterations than this
+    (for gamg/icc the threshold is at least 1.5× the count right after a rebuild);
+    ``max_iterations``: CG cap (exceeding it after a rebuild is a :class:`SolverError`).
+    """
+
+    def __init__(
+        self,
+        backend: str = "petsc",
+        rtol: float = 1e-12,
+        pc: str = "cholesky",
+        refresh_iterations: int = 10,
+        max_iterations: int = 5000,
+    ) -> None:
+        require(
+            backend in _BACKENDS, f"flow backend = {backend!r} is not allowed: choose {_BACKENDS}"
+        )
+        require(pc in _PCS, f"flow preconditioner pc = {pc!r} is not allowed: choose {_PCS}")
+        require(
+            isinstance(rtol, float | int) and 0.0 < rtol <= 1e-3,
+            f"flow.rtol = {rtol!r} is out of range: allowed (0, 0.001]",
+        )
+        require(
+            isinstance(refresh_iterations, int) and refresh_iterations >= 1,
+            f"refresh_iterations = {refresh_iterations!r}: allowed integers >= 1",
+        )
+        self.backend = backend
+        self.rtol = float(rtol)
+        self.pc = pc
+        self.refresh_iterations = refresh_iterations
+        self.max_iterations = int(max_iterations)
+        self._structure: _Structure | None = None
+        self._pressure: np.ndarray | None = None
+        self._petsc: Any = None
+        self._A: _PetscMatrix | None = None
+        self._P: _PetscMatrix | None = None
+        self._ksp: Any = None
+        self._P_pattern: _Structure | None = None
+        self._refresh_next = True
+        self._its_after_refresh = 0
+        self._q_estimate = 0.0  # total flow of the previous solve, m³/s
+        self._x: Any = None
+        self._b: Any = None
+        #: counters for diagnostics: solves, topology rebuilds, preconditioner rebuilds
+        self.stats = {"solves": 0, "topology_builds": 0, "pc_builds": 0, "iterations": 0}
+
+    # ------------------------------------------------------------------------ public
+    def solve(
+        self,
+        throats: ThroatsLike,
+        conductance: np.ndarray,
+        n_pores: int,
+        p_in: float,
+        p_out: float,
+        lx: float,
+        ly: float,
+        d: float,
+        mu: float,
+    ) -> FlowSolution:
+        """Pore pressures and throat flows for inlet pressure ``p_in`` and outlet ``p_out`` (Pa).
+
+        ``conductance`` (E,) in m³/(Pa·s) (:func:`throat_conductance`), ``n_pores`` the number
+        of pores T, ``lx`` the x period and ``ly`` the inlet–outlet distance (m), ``d`` the grain
+        diameter (m), ``mu`` the viscosity (Pa·s). Raises :class:`SolverError` if the system is
+        singular (pores cut off from both reservoirs) or CG does not converge, and
+        :class:`InputError` for malformed input.
+        """
+        pores = np.asarray(throats.pores)
+        g = np.asarray(conductance, dtype=float)
+        dp = float(p_in) - float(p_out)
+        require(dp > 0.0, f"p_in - p_out = {dp!r} Pa is out of range: allowed (0, inf)")
+        for name, v in (("lx", lx), ("ly", ly), ("d", d), ("mu", mu)):
+            require(float(v) > 0.0, f"{name} = {v!r} is out of range: allowed (0, inf)")
+        topology_changed = self._structure is None or not self._structure.same(pores, n_pores)
+        if topology_changed:
+            self._structure = _Structure(pores, int(n_pores))
+            self.stats["topology_builds"] += 1
+        st = self._structure
+        require(
+            g.shape == (st.n_throats,),
+            f"conductance has shape {g.shape}, expected ({st.n_throats},)",
+        )
+        if not (g.min() > 0.0 and np.isfinite(g).all()):
+            i = int(np.flatnonzero(~(np.isfinite(g) & (g > 0.0)))[0])
+            raise InputError(f"throat {i} has conductance {g[i]!r} m^3/(Pa s): allowed (0, inf)")
+        # Scale L p = b by the largest conductance: the solution is unchanged, and the matrix
+        # entries become O(1), far from PETSc's absolute zero-pivot threshold (~1e-14);
+        # conductances of micrometre throats are ~1e-15 m³/(Pa·s).
+        scale = 1.0 / float(g.max())
+        gs = g * scale
+        data = st.S @ gs
+        c_in, c_out = st.reservoir_coefficients(gs)
+        pi, po = float(p_in), float(p_out)
+        if self.backend == "petsc":
+            p, its, refreshed, relres = self._solve_petsc(
+                st, data, c_in, c_out, pi, po, scale, topology_changed
+            )
+        else:
+            p, its, refreshed, relres = self._solve_scipy(st, data, c_in, c_out, pi, po)
+        self._pressure = p
+        self.stats["solves"] += 1
+        self.stats["iterations"] += its
+        return self._postprocess(
+            throats, st, g, p, p_in, p_out, lx, ly, d, mu, its, refreshed, relres
+        )
+
+    def close(self) -> None:
+        """Free the PETSc objects (also done on garbage collection)."""
+        for obj in (self._ksp, self._A, self._P, self._x, self._b):
+            if isinstance(obj, _PetscMatrix):
+                obj.mat.destroy()
+            elif obj is not None:
+                obj.destroy()
+        self._ksp = self._A = self._P = self._x = self._b = None
+        self._P_pattern = None
+        self._structure = None  # the next solve rebuilds everything
+        self._refresh_next = True
+
+    # ------------------------------------------------------------------------ petsc
+    def _setup_ksp(self) -> None:
+        PETSc = self._petsc
+        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+        ksp.setType("cg")
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        pc = ksp.getPC()
+        pc.setType(self.pc)
+        if self.pc == "cholesky":
+            pc.setFactorSolverType("petsc")
+            pc.setFactorOrdering("nd")
+        ksp.setInitialGuessNonzero(True)
+        self._ksp = ksp
+
+    def _new_matrix(self, st: _Structure, data: np.ndarray) -> _PetscMatrix:
+        """An AIJ matrix on (a copy of) ``data`` with the arrays it is built on."""
+        PETSc = self._petsc
+        it = PETSc.IntType
+        indptr = st.indptr.astype(it)
+        indices = st.indices.astype(it)
+        vals = np.array(data, dtype=PETSc.ScalarType)
+        mat = PETSc.Mat().createAIJWithArrays(
+            (st.n, st.n), (indptr, indices, vals), comm=PETSc.COMM_SELF
+        )
+        mat.assemble()
+        # Check that PETSc really works on our array (MatCreateSeqAIJWithArrays); if a
+        # petsc4py version copies instead, fall back to setValuesCSR for every update.
+        old = vals[0]
+        vals[0] = old + 1.0
+        mat.stateIncrease()
+        shared = mat.getValue(0, int(st.indices[0])) == vals[0]
+        vals[0] = old
+        mat.stateIncrease()
+        if not shared:
+            mat.setValuesCSR(indptr, indices, vals)
+            mat.assemble()
+        return _PetscMatrix(mat, indptr, indices, vals, bool(shared))
+
+    def _solve_petsc(
+        self,
+        st: _Structure,
+        data: np.ndarray,
+        c_in: np.ndarray,
+        c_out: np.ndarray,
+        p_in: float,
+        p_out: float,
+        scale: float,
+        topology_changed: bool,
+    ) -> tuple[np.ndarray, int, bool, float]:
+        rhs = c_in * p_in + c_out * p_out
+        if self._petsc is None:
+            self._petsc = _import_petsc()
+        PETSc = self._petsc
+        if self._ksp is None:
+            self._setup_ksp()
+        n = st.n
+        if topology_changed:
+            if self._A is not None:
+                if self._A.mat.getSize()[0] != n:  # PETSc cannot resize a used KSP/PC
+                    self._ksp.destroy()
+                    self._setup_ksp()
+                    if self._P is not None:
+                        self._P.mat.destroy()
+                    self._P = None
+                    self._P_pattern = None
+                self._A.mat.destroy()
+            self._A = self._new_matrix(st, data)
+            self._x = self._A.mat.createVecRight()
+            self._b = self._A.mat.createVecLeft()
+            if self._P is None or self._P.mat.getSize()[0] != n:
+                self._refresh_next = True
+            else:  # same size: keep the lagged preconditioner of the old pattern for now
+                self._ksp.setOperators(self._A.mat, self._P.mat)
+            if self._pressure is None or self._pressure.size != n:
+                self._pressure = np.zeros(n)
+        else:
+            self._A.update(data)
+        self._b.array[:] = rhs
+        bnorm = float(np.linalg.norm(rhs))
+        floor = _ROUNDOFF * bnorm
+        # convergence: ‖r‖₂ ≤ max(rtol·Q_total, round-off floor); Q_total (scaled) is first
+        # estimated from the previous solve, then checked against the new solution
+        q_guess = self._q_estimate * scale
+        atol = max(self.rtol * q_guess, floor)
+        refreshed = False
+        total_its = 0
+        for attempt in range(4):
+            if self._refresh_next:
+                self._refresh_preconditioner(st, data)
+                refreshed = True
+            self._ksp.setTolerances(rtol=_ROUNDOFF, atol=atol, max_it=self.max_iterations)
+            self._x.array[:] = self._pressure
+            try:
+                self._ksp.solve(self._b, self._x)
+            except PETSc.Error as exc:
+                self._refresh_next = True
+                raise SolverError(
+                    f"PETSc failed while solving the pressure ({n} pores, pc={self.pc}): "
+                    f"{str(exc).splitlines()[-1] if str(exc) else exc!r}"
+                ) from None
+            reason = self._ksp.getConvergedReason()
+            its = int(self._ksp.getIterationNumber())
+            total_its += its
+            rnorm = float(self._ksp.getResidualNorm())
+            if reason <= 0:
+                if refreshed or attempt == 3:
+                    raise SolverError(
+                        f"pressure solve did not converge: KSP reason "
+                        f"{_reason_name(PETSc, reason)} ({reason}) after {its} CG iterations, "
+                        f"residual {rnorm / max(bnorm, 1e-300):.3g}·|b| > target "
+                        f"{atol / max(bnorm, 1e-300):.3g}·|b| (rtol {self.rtol:g} of the total "
+                        f"flow; {n} pores, pc={self.pc})"
+                    )
+                self._refresh_next = True  # a lagged preconditioner failed: rebuild and retry
+                continue
+            p = self._x.array.copy()
+            q = _total_flow(p, c_in, c_out, p_in, p_out)
+            target = max(self.rtol * q, floor)
+            if rnorm <= target:
+                break
+            self._pressure = p  # the guess of Q_total was too large: tighten and continue
+            atol = 0.5 * target
+        else:
+            self._refresh_next = True
+            raise SolverError(
+                f"pressure solve stagnated: residual {rnorm:.3g} above the target "
+                f"{target:.3g} (rtol {self.rtol:g} of the total flow {q:.3g}, scaled units) "
+                f"after {total_its} CG iterations ({n} pores, pc={self.pc})"
+            )
+        if refreshed:
+            self._its_after_refresh = its
+        threshold = self.refresh_iterations
+        if self.pc != "cholesky":
+            threshold = max(threshold, int(1.5 * self._its_after_refresh) + 2)
+        self._refresh_next = its > threshold
+        self._q_estimate = q / scale
+        return p, total_its, refreshed, rnorm / max(q, 1e-300)
+
+    def _refresh_preconditioner(self, st: _Structure, data: np.ndarray) -> None:
+        if self._P is not None and self._P_pattern is st:
+            self._P.update(data)
+        else:
+            if self._P is not None:
+                self._P.mat.destroy()
+            self._P = self._new_matrix(st, data)
+            self._P_pattern = st
+        self._ksp.setOperators(self._A.mat, self._P.mat)
+        try:
+            self._ksp.setUp()
+        except self._petsc.Error as exc:
+            self._refresh_next = True
+            raise SolverError(
+                f"PETSc could not build the preconditioner pc={self.pc} ({st.n} pores): "
+                f"{str(exc).splitlines()[-1] if str(exc) else exc!r}"
+            ) from None
+        self._refresh_next = False
+        self.stats["pc_builds"] += 1
+
+    # ------------------------------------------------------------------------ scipy
+    def _solve_scipy(
+        self,
+        st: _Structure,
+        data: np.ndarray,
+        c_in: np.ndarray,
+        c_out: np.ndarray,
+        p_in: float,
+        p_out: float,
+    ) -> tuple[np.ndarray, int, bool, float]:
+        from scipy.sparse.linalg import splu
+
+        rhs = c_in * p_in + c_out * p_out
+        # L is symmetric, so its CSR arrays read as CSC describe the same matrix
+        mat = sp.csc_matrix((data, st.indices, st.indptr), shape=(st.n, st.n))
+        try:
+            lu = splu(
+                mat,
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError as exc:
+            raise SolverError(
+                f"scipy could not factorise the conductance matrix ({st.n} pores): {exc}"
+            ) from None
+        p = lu.solve(rhs)
+        rnorm = float(np.linalg.norm(rhs - mat @ p))
+        q = _total_flow(p, c_in, c_out, p_in, p_out) if np.isfinite(p).all() else np.nan
+        target = max(self.rtol * q, _ROUNDOFF * float(np.linalg.norm(rhs)))
+        if not rnorm <= max(target, 1e-10 * q):
+            raise SolverError(
+                f"scipy direct solve is inaccurate: residual {rnorm:.3g} against total flow "
+                f"{q:.3g} (scaled units; {st.n} pores): the conductance matrix is (nearly) singular"
+            )
+        relres = rnorm / max(q, 1e-300)
+        return p, 0, True, relres
+
+    # ------------------------------------------------------------------------ results
+    def _postprocess(
+        self,
+        throats: ThroatsLike,
+        st: _Structure,
+        g: np.ndarray,
+        p: np.ndarray,
+        p_in: float,
+        p_out: float,
+        lx: float,
+        ly: float,
+        d: float,
+        mu: float,
+        its: int,
+        refreshed: bool,
+        relres: float,
+    ) -> FlowSolution:
+        # extended pressure: index -2 (OUTLET) → p_out, -1 (INLET) → p_in
+        ext = np.empty(st.n + 2)
+        ext[: st.n] = p
+        ext[OUTLET] = p_out
+        ext[INLET] = p_in
+        pores = st.pores
+        q = g * (ext[pores[:, 0]] - ext[pores[:, 1]])
+        width = np.asarray(throats.width, dtype=float)
+        direction = np.asarray(throats.direction, dtype=float)
+        vel = (q / (width * d))[:, None] * direction
+        q_in = float(q @ st.s_in)
+        q_out = float(q @ st.s_out)
+        q_total = 0.5 * (q_in + q_out)
+        kappa = mu * q_total * ly / (lx * d * (float(p_in) - float(p_out)))
+        for arr in (p, q, vel):
+            arr.setflags(write=False)
+        return FlowSolution(
+            pressure=p,
+            throat_flow=q,
+            throat_velocity=vel,
+            inlet_flow=q_in,
+            outlet_flow=q_out,
+            kappa_macro=kappa,
+            iterations=its,
+            backend=self.backend,
+            refreshed=refreshed,
+            rel_residual=relres,
+        )
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+#: round-off floor of the residual, relative to ‖b‖₂: below it CG cannot make progress
+_ROUNDOFF = 64.0 * float(np.finfo(float).eps)
+
+
+def _total_flow(
+    p: np.ndarray, c_in: np.ndarray, c_out: np.ndarray, p_in: float, p_out: float
+) -> float:
+    """Mean of the flows out of the inlet and into the outlet through pore–reservoir throats
+    (c = Σ g of each pore's reservoir throats; same units as the residual)."""
+    q_in = p_in * c_in.sum() - float(c_in @ p)
+    q_out = float(c_out @ p) - p_out * c_out.sum()
+    return 0.5 * (q_in + q_out)
+
+
+def _reason_name(PETSc: Any, reason: int) -> str:
+    for name in dir(PETSc.KSP.ConvergedReason):
+        if not name.startswith("_") and getattr(PETSc.KSP.ConvergedReason, name) == reason:
+            return name
+    return str(reason)
+
+
+def solve_flow(
+    throats: ThroatsLike,
+    conductance: np.ndarray,
+    n_pores: int,
+    p_in: float,
+    p_out: float,
+    lx: float,
+    ly: float,
+    d: float,
+    mu: float,
+    backend: str = "petsc",
+    rtol: float = 1e-12,
+) -> FlowSolution:
+    """One-off solve with a fresh :class:`PressureSolver` (convenience; no reuse)."""
+    solver = PressureSolver(backend=backend, rtol=rtol)
+    try:
+        return solver.solve(throats, conductance, n_pores, p_in, p_out, lx, ly, d, mu)
+    finally:
+        solver.close()
+
+
+__all__ = [
+    "INLET",
+    "OUTLET",
+    "FlowSolution",
+    "PressureSolver",
+    "pore_mass_balance",
+    "solve_flow",
+    "throat_conductance",
+]

@@ -1,0 +1,428 @@
+"""PNG figures of configurations and results, in the style of the paper's Figs. 5–8.
+
+Every function takes data and an output path, draws on its own
+:class:`matplotlib.figure.Figure` with the Agg canvas (no pyplot, no global state, safe in
+worker processes and without a display), writes the PNG atomically (a temporary file in the
+same directory, then :func:`os.replace`) and returns the path. Inputs are SI: positions and
+diameters in metres (axes are labelled in µm), angles in degrees.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import EllipseCollection, LineCollection
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+from numpy.typing import ArrayLike
+
+from porenet.analysis import (
+    PAPER_FIT_A,
+    PAPER_FIT_B,
+    HistogramStats,
+    InverseLogFit,
+    histogram_peaks,
+)
+from porenet.errors import InputError, require
+
+__all__ = [
+    "plot_configuration",
+    "plot_histograms",
+    "plot_kappa_vs_porosity",
+    "plot_permeability_curve",
+    "save_figure_atomic",
+]
+
+_UM = 1e6  # metres → micrometres for axis labels
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure_atomic(fig: Figure, path: str | os.PathLike[str], dpi: float = 150) -> Path:
+    """Write ``fig`` as PNG to ``path`` via a temporary file and a rename; return the path.
+
+    The parent directory is created if needed. On failure the temporary file is removed and the
+    previous content of ``path`` (if any) is left untouched.
+    """
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    # os.open with mode 0o666 lets the umask decide the permissions (mkstemp would force 0600)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=dpi)
+        os.replace(tmp, out)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Fig. 6: a configuration
+# --------------------------------------------------------------------------------------------
+
+
+def _periodic_copies(x: np.ndarray, reach: float, lx: float) -> list[float]:
+    """Shifts (0, ±lx) under which something spanning x ± reach is visible in [0, lx]."""
+    shifts = [0.0]
+    if np.any(x - reach < 0.0):
+        shifts.append(lx)
+    if np.any(x + reach > lx):
+        shifts.append(-lx)
+    return shifts
+
+
+def plot_configuration(
+    path: str | os.PathLike[str],
+    positions: ArrayLike,
+    diameter: float,
+    lx: float,
+    ly_bounds: tuple[float, float],
+    throat_segments: ArrayLike | None = None,
+    throat_values: ArrayLike | None = None,
+    title: str | None = None,
+    *,
+    value_label: str = "|Q| (m³/s)",
+    cmap: str = "viridis",
+    dpi: float = 150,
+    width_in: float = 7.0,
+) -> Path:
+    """Grains as circles to scale, optional throats coloured by |value| on a log scale.
+
+    ``positions`` (N, 2) and ``diameter`` in metres; x is periodic with period ``lx`` (grains
+    are wrapped into [0, lx) and those crossing x = 0 or x = lx are drawn a second time at their
+    periodic image; the view is clipped to [0, lx]). ``ly_bounds`` are the y of the
+    outlet and inlet lines (m, either order), drawn dashed. ``throat_segments`` is (E, 2, 2)
+    segment end points (m), ``throat_values`` an (E,) array (e.g. Q in m³/s); segments that
+    leave [0, lx] are also drawn shifted by ±lx. Throats are drawn above the grains so the flow
+    stays visible in dense packings; zero (or non-finite) values are drawn grey.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 2:
+        raise InputError(f"positions must have shape (N, 2); got {pos.shape}")
+    require(diameter > 0 and lx > 0, "diameter and lx must be > 0")
+    y0, y1 = sorted(float(v) for v in ly_bounds)
+    x = np.mod(pos[:, 0], lx)
+    y = pos[:, 1]
+    r = 0.5 * diameter
+    pad = 0.6 * diameter
+    ylo = min(y0, float(y.min(initial=y0)) - r) - pad
+    yhi = max(y1, float(y.max(initial=y1)) + r) + pad
+    aspect = (yhi - ylo) / lx
+    has_bar = throat_segments is not None and throat_values is not None
+    ax_w = width_in - (1.5 if has_bar else 0.6)  # room for the colour bar and the labels
+    fig = _new_figure(width_in, max(2.5, min(3.0 * width_in, ax_w * aspect + 0.9)))
+    ax = fig.add_subplot()
+    if throat_segments is not None:
+        seg = np.asarray(throat_segments, dtype=np.float64)
+        if seg.ndim != 3 or seg.shape[1:] != (2, 2):
+            raise InputError(f"throat_segments must have shape (E, 2, 2); got {seg.shape}")
+        vals = None
+        if throat_values is not None:
+            vals = np.abs(np.asarray(throat_values, dtype=np.float64).ravel())
+            require(vals.size == seg.shape[0], "throat_values must have one value per segment")
+        all_seg, all_val = [], []
+        sx = seg[:, :, 0]
+        for shift in (0.0, lx, -lx):
+            sel = (
+                np.ones(seg.shape[0], dtype=bool)
+                if shift == 0.0
+                else ((sx + shift).max(axis=1) > 0.0) & ((sx + shift).min(axis=1) < lx)
+            )
+            if shift != 0.0:
+                sel &= (sx.min(axis=1) < 0.0) | (sx.max(axis=1) > lx)
+            if np.any(sel):
+                s = seg[sel].copy()
+                s[:, :, 0] += shift
+                all_seg.append(s)
+                if vals is not None:
+                    all_val.append(vals[sel])
+        segs = np.concatenate(all_seg) if all_seg else np.empty((0, 2, 2))
+        if vals is None:
+            lc = LineCollection(segs * _UM, colors="0.3", linewidths=0.6, zorder=3)
+            ax.add_collection(lc)
+        else:
+            v = np.concatenate(all_val) if all_val else np.empty(0)
+            pos_v = v[np.isfinite(v) & (v > 0)]
+            zero = ~(np.isfinite(v) & (v > 0))
+            if np.any(zero):
+                ax.add_collection(
+                    LineCollection(segs[zero] * _UM, colors="0.6", linewidths=0.5, zorder=3)
+                )
+            if pos_v.size:
+                vmin, vmax = float(pos_v.min()), float(pos_v.max())
+                if vmax <= vmin:
+                    vmin, vmax = vmin / 2.0, vmax * 2.0
+                lc = LineCollection(
+                    segs[~zero] * _UM,
+                    cmap=cmap,
+                    norm=LogNorm(vmin=vmin, vmax=vmax),
+                    linewidths=1.0,
+                    zorder=3,
+                )
+                lc.set_array(v[~zero])
+                ax.add_collection(lc)
+                fig.colorbar(lc, ax=ax, label=value_label, shrink=0.8)
+    offsets = [np.column_stack([x + s, y]) for s in _periodic_copies(x, r, lx)]
+    for off in offsets:
+        # keep only grains that are (partly) visible in this copy
+        vis = (off[:, 0] + r > 0.0) & (off[:, 0] - r < lx)
+        if not np.any(vis):
+            continue
+        ec = EllipseCollection(
+            widths=diameter * _UM,
+            heights=diameter * _UM,
+            angles=0.0,
+            units="xy",
+            offsets=off[vis] * _UM,
+            offset_transform=ax.transData,
+            facecolors="#c8a165",
+            edgecolors="#5a4320",
+            linewidths=0.3,
+            alpha=0.85,
+            zorder=2,
+        )
+        ax.add_collection(ec)
+    for yy, lab in ((y1, "inlet"), (y0, "outlet")):
+        ax.axhline(yy * _UM, color="tab:blue", ls="--", lw=0.8, zorder=4)
+        ax.text(lx * _UM, yy * _UM, f" {lab}", va="center", ha="left", fontsize=7)
+    ax.set_xlim(0.0, lx * _UM)
+    ax.set_ylim(ylo * _UM, yhi * _UM)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (µm), periodic")
+    ax.set_ylabel("y (µm), flow ↓")
+    if title:
+        ax.set_title(title)
+    return save_figure_atomic(fig, path, dpi)
+
+
+# --------------------------------------------------------------------------------------------
+# Fig. 7: angle histograms
+# --------------------------------------------------------------------------------------------
+
+
+def plot_histograms(
+    path: str | os.PathLike[str],
+    stats_by_porosity: Mapping[float, HistogramStats],
+    paper_peaks: Mapping[float, Sequence[float]] | None = None,
+    *,
+    density: bool = False,
+    show_peaks: bool = True,
+    peak_kwargs: Mapping[str, object] | None = None,
+    dpi: float = 150,
+) -> Path:
+    """One panel per porosity: mean N(α) per realization with standard-error bars.
+
+    ``stats_by_porosity`` maps φ to :class:`~porenet.analysis.HistogramStats`; with
+    ``density`` the probability density (1/degree) is drawn instead of counts. The maxima found
+    by :func:`~porenet.analysis.histogram_peaks` (options ``peak_kwargs``, unfolded so that both
+    α and 180° − α are marked) are drawn as red dotted lines; ``paper_peaks`` maps φ to the
+    angles the paper reports (e.g. ``{0.57: [25, 90, 155], 0.71: [60, 120]}``), drawn as grey
+    dashed lines.
+    """
+    require(len(stats_by_porosity) >= 1, "plot_histograms needs at least one porosity")
+    phis = sorted(stats_by_porosity)
+    n = len(phis)
+    fig = _new_figure(4.2 * min(n, 3), 3.2 * ((n + 2) // 3))
+    axes = fig.subplots((n + 2) // 3, min(n, 3), squeeze=False).ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    pk = dict(peak_kwargs or {})
+    pk.setdefault("fold", False)
+    for ax, phi, letter in zip(axes, phis, "abcdefghijklmnopqrstuvwxyz", strict=False):
+        st = stats_by_porosity[phi]
+        mean = st.density_mean if density else st.mean
+        err = st.density_std_error if density else st.std_error
+        err = np.where(np.isfinite(err), err, 0.0)
+        centres, widths = st.centres, np.diff(st.edges)
+        if st.edges[0] < 0.0 and abs(st.edges[-1] - st.edges[0] - 180.0) < 1e-9:
+            # the bin centred on 0° wraps across 0° ≡ 180°: draw it at both ends
+            centres = np.append(centres, centres[0] + 180.0)
+            widths = np.append(widths, widths[0])
+            mean = np.append(mean, mean[0])
+            err = np.append(err, err[0])
+        ax.bar(
+            centres,
+            mean,
+            width=widths * 0.9,
+            color="#7aa6c2",
+            edgecolor="#2b5d7d",
+            linewidth=0.5,
+            yerr=err,
+            error_kw={"elinewidth": 0.8, "capsize": 1.5, "ecolor": "k"},
+        )
+        if show_peaks:
+            try:
+                peaks = histogram_peaks(st, density=density, **pk)  # type: ignore[arg-type]
+            except InputError:
+                peaks = None
+            if peaks is not None:
+                for i, a in enumerate(peaks.angles):
+                    ax.axvline(
+                        a, color="tab:red", ls=":", lw=1.2, label="our peaks" if i == 0 else None
+                    )
+        if paper_peaks and phi in paper_peaks:
+            for i, a in enumerate(paper_peaks[phi]):
+                ax.axvline(a, color="0.4", ls="--", lw=1.0, label="paper" if i == 0 else None)
+        ax.set_xlim(0, 180)
+        ax.set_xticks(np.arange(0, 181, 30))
+        ax.set_xlabel("α (degrees)")
+        ax.set_ylabel("p(α) (1/degree)" if density else "N(α) per realization")
+        ax.set_title(f"({letter}) φ = {phi:.2f}, R = {st.n_realizations}")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper right")
+    return save_figure_atomic(fig, path, dpi)
+
+
+# --------------------------------------------------------------------------------------------
+# Fig. 8: κ/κ0 against φ
+# --------------------------------------------------------------------------------------------
+
+
+def plot_kappa_vs_porosity(
+    path: str | os.PathLike[str],
+    phi: ArrayLike,
+    kappa_ratio: ArrayLike,
+    err: ArrayLike | None,
+    fit: InverseLogFit | None,
+    *,
+    paper_fit: tuple[float, float] | None = (PAPER_FIT_A, PAPER_FIT_B),
+    logy: bool = False,
+    dpi: float = 150,
+) -> Path:
+    """κ/κ0 (dimensionless) against porosity with error bars and the fitted (a + b ln φ)⁻¹.
+
+    ``err`` are standard errors of ``kappa_ratio`` (or None). ``paper_fit`` = (a, b) draws the
+    paper's curve (dashed) for comparison; None omits it. Curves are drawn up to just below
+    their divergence exp(−a/b).
+    """
+    p = np.asarray(phi, dtype=np.float64).ravel()
+    k = np.asarray(kappa_ratio, dtype=np.float64).ravel()
+    require(p.size == k.size and p.size >= 1, "phi and kappa_ratio must have the same length ≥ 1")
+    e = None if err is None else np.asarray(err, dtype=np.float64).ravel()
+    fig = _new_figure(5.0, 3.8)
+    ax = fig.add_subplot()
+    ax.errorbar(p, k, yerr=e, fmt="o", color="k", ms=4, capsize=2, label="network model")
+    lo = float(p.min()) - 0.02
+    hi = float(p.max()) + 0.02
+
+    def curve(a: float, b: float, **kw: object) -> None:
+        top = hi
+        if b < 0:  # model diverges at exp(-a/b) from below
+            top = min(hi, np.exp(-a / b) - 1e-3)
+        if top <= lo:
+            return
+        xs = np.linspace(lo, top, 400)
+        ys = 1.0 / (a + b * np.log(xs))
+        ys[ys <= 0] = np.nan
+        ax.plot(xs, ys, **kw)  # type: ignore[arg-type]
+
+    if fit is not None:
+        curve(
+            fit.a,
+            fit.b,
+            color="tab:red",
+            lw=1.5,
+            label=(
+                f"fit a = {fit.a:.3f} ± {fit.a_err:.3f}, b = {fit.b:.3f} ± {fit.b_err:.3f}"
+                f"\nφ_div = {fit.phi_divergence:.3f}"
+            ),
+        )
+        if np.isfinite(fit.phi_divergence) and lo < fit.phi_divergence < hi:
+            ax.axvline(fit.phi_divergence, color="tab:red", ls=":", lw=0.8)
+    if paper_fit is not None:
+        curve(
+            paper_fit[0],
+            paper_fit[1],
+            color="0.4",
+            ls="--",
+            lw=1.2,
+            label=f"paper a = {paper_fit[0]:g}, b = {paper_fit[1]:g}",
+        )
+    if logy:
+        ax.set_yscale("log")
+    else:
+        finite = k[np.isfinite(k)]
+        if finite.size:
+            top = float(np.max(finite + (0 if e is None else np.nan_to_num(e))))
+            ax.set_ylim(0.0, 1.3 * top if top > 0 else 1.0)
+    ax.set_xlim(lo, hi)
+    ax.set_xlabel("porosity φ")
+    ax.set_ylabel("κ / κ0")
+    ax.legend(fontsize=7, loc="upper left")
+    return save_figure_atomic(fig, path, dpi)
+
+
+# --------------------------------------------------------------------------------------------
+# Fig. 5: the cell permeability curve
+# --------------------------------------------------------------------------------------------
+
+
+def plot_permeability_curve(
+    path: str | os.PathLike[str],
+    table_w_over_d: ArrayLike,
+    kappa_ratio: ArrayLike,
+    rel_error: ArrayLike | None,
+    polynomial: Callable[[np.ndarray], np.ndarray],
+    poly_range: tuple[float, float],
+    interpolant: Callable[[np.ndarray], np.ndarray] | None = None,
+    *,
+    logy: bool = False,
+    dpi: float = 150,
+) -> Path:
+    """κ/κ0 against w/d from the cell study, the quartic fit and an optional interpolant.
+
+    ``rel_error`` are relative error estimates of ``kappa_ratio`` (drawn as ±rel·κ bars).
+    ``polynomial`` must be callable (e.g. ``numpy.polynomial.Polynomial`` or ``numpy.poly1d``;
+    bare coefficient lists are refused because their order is ambiguous); it is drawn solid on
+    ``poly_range`` (where it was fitted) and dotted outside it over the table's range, to show
+    where it would be an extrapolation. ``interpolant`` (callable) is drawn dashed.
+    """
+    w = np.asarray(table_w_over_d, dtype=np.float64).ravel()
+    k = np.asarray(kappa_ratio, dtype=np.float64).ravel()
+    require(w.size == k.size and w.size >= 1, "w/d and kappa_ratio must have the same length")
+    if not callable(polynomial):
+        raise InputError(
+            "polynomial must be callable (numpy.polynomial.Polynomial or numpy.poly1d); "
+            "a coefficient list is ambiguous about its order"
+        )
+    require(interpolant is None or callable(interpolant), "interpolant must be callable or None")
+    plo, phi_ = sorted(float(v) for v in poly_range)
+    fig = _new_figure(5.0, 3.8)
+    ax = fig.add_subplot()
+    yerr = None if rel_error is None else np.abs(np.asarray(rel_error, dtype=np.float64)) * k
+    ax.errorbar(w, k, yerr=yerr, fmt="o", ms=4, color="k", capsize=2, label="cell (FEM)")
+    lo = min(float(w.min()), plo)
+    hi = max(float(w.max()), phi_)
+    xs = np.linspace(plo, phi_, 300)
+    ax.plot(xs, polynomial(xs), color="tab:red", lw=1.5, label="quartic fit")
+    ext_label: str | None = "quartic, extrapolated"
+    for a, b in ((lo, plo), (phi_, hi)):
+        if b > a:
+            xo = np.linspace(a, b, 100)
+            ax.plot(xo, polynomial(xo), color="tab:red", lw=1.0, ls=":", label=ext_label)
+            ext_label = None
+    if interpolant is not None:
+        xi = np.linspace(float(w.min()), float(w.max()), 300)
+        ax.plot(xi, interpolant(xi), color="tab:blue", lw=1.2, ls="--", label="interpolant")
+    ax.axvspan(plo, phi_, color="tab:red", alpha=0.05, lw=0, label="quartic fit range")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel("w / d")
+    ax.set_ylabel("κ / κ0")
+    ax.legend(fontsize=8, loc="upper left")
+    return save_figure_atomic(fig, path, dpi)

@@ -1,0 +1,119 @@
+"""Throats of the pore network: one per Delaunay edge (DESIGN §3.4), vectorised.
+
+Pores are the triangles of a :class:`~porenet.triangulation.PeriodicTriangulation`; the throat
+of edge (i, j) is the channel between grains i and j. Its width is the centre distance
+w = |x_i − x_j| (periodic image), its length l the distance between the barycentres of the two
+pores it joins. A boundary (hull) edge joins its pore to a reservoir line: to the inlet line
+(``INLET``) when it lies on the top boundary chain, to the outlet line (``OUTLET``) on the
+bottom one (top/bottom decided by the side of the pore's third vertex, which the
+triangulation records in ``hull_top``). Such a throat runs from the pore barycentre straight
+(perpendicularly) to its line: l = |y_line − y_barycentre|, floored at
+``MIN_HULL_LENGTH_FRACTION``·w so that a pore touching the line never gets an infinite
+conductance, and its direction is (0, +1) towards the inlet or (0, −1) towards the outlet.
+
+All lengths in metres. See docs/network.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from porenet.errors import InputError
+from porenet.triangulation import PeriodicTriangulation
+
+#: reservoir "pore" index of the inlet (top) line
+INLET = -1
+#: reservoir "pore" index of the outlet (bottom) line
+OUTLET = -2
+#: a boundary throat is at least this fraction of its width long
+MIN_HULL_LENGTH_FRACTION = 0.1
+
+
+@dataclass(frozen=True)
+class Throats:
+    """One throat per triangulation edge (arrays indexed like ``tri.edges``), SI units.
+
+    ``grains`` (E,2) the two grains bounding the throat; ``pores`` (E,2) the pores (triangle
+    indices) at its ends, ``INLET``/``OUTLET`` in column 1 for boundary throats; ``width``
+    (E,) m; ``length`` (E,) m; ``direction`` (E,2) unit vector from pore ``pores[:,0]`` to
+    ``pores[:,1]`` (minimum image); ``barycentres`` (T,2) pore barycentres, x in [0, lx), m.
+    """
+
+    grains: np.ndarray
+    pores: np.ndarray
+    width: np.ndarray
+    length: np.ndarray
+    direction: np.ndarray
+    barycentres: np.ndarray
+
+    @property
+    def n_pores(self) -> int:
+        return int(self.barycentres.shape[0])
+
+    @property
+    def boundary(self) -> np.ndarray:
+        """Mask of the throats that end on the inlet or outlet line."""
+        return self.pores[:, 1] < 0
+
+
+def build_throats(
+    tri: PeriodicTriangulation, positions: np.ndarray, y_in: float, y_out: float
+) -> Throats:
+    """Throat geometry of ``tri`` for grain centres ``positions`` (N,2, m).
+
+    ``y_in`` / ``y_out`` are the inlet (top) and outlet (bottom) lines (m); ``positions`` must
+    be the ones ``tri`` was built or repaired with (the shifts refer to them).
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise InputError(f"positions must have shape (N, 2), got {p.shape}")
+    if tri.hull is None or tri.hull_top is None:
+        raise InputError("the triangulation carries no boundary information (use triangulate)")
+    lx = tri.lx
+    x = p[:, 0]
+    y = p[:, 1]
+    edges = tri.edges
+    i, j = edges[:, 0], edges[:, 1]
+    ex = x[j] + tri.edge_shift * lx - x[i]
+    ey = y[j] - y[i]
+    width = np.sqrt(ex * ex + ey * ey)
+
+    tris = tri.triangles
+    bx = (x[tris].sum(axis=1) + lx * tri.shifts.sum(axis=1)) * (1.0 / 3.0)
+    by = y[tris].sum(axis=1) * (1.0 / 3.0)
+
+    et = tri.edge_triangles
+    pores = et.copy()
+    hull = tri.hull
+    t0 = et[:, 0]
+    t1 = et[:, 1]
+    interior = t1 >= 0
+    t1c = np.where(interior, t1, t0)
+    dx = bx[t1c] - bx[t0]
+    dx -= lx * np.rint(dx / lx)
+    dy = by[t1c] - by[t0]
+    top = tri.hull_top
+    pores[hull, 1] = np.where(top, INLET, OUTLET)
+    line = np.where(top, y_in, y_out)
+    dx[hull] = 0.0
+    dy[hull] = line - by[t0[hull]]
+    length = np.sqrt(dx * dx + dy * dy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        direction = np.column_stack([dx / length, dy / length])
+    direction[hull, 0] = 0.0
+    direction[hull, 1] = np.where(top, 1.0, -1.0)
+    length[hull] = np.maximum(length[hull], MIN_HULL_LENGTH_FRACTION * width[hull])
+    bary = np.column_stack([np.mod(bx, lx), by])
+    return Throats(
+        grains=edges,
+        pores=pores,
+        width=width,
+        length=length,
+        direction=direction,
+        barycentres=bary,
+    )
+
+
+__all__ = ["INLET", "MIN_HULL_LENGTH_FRACTION", "OUTLET", "Throats", "build_throats"]

@@ -1,0 +1,730 @@
+"""Periodic-in-x Delaunay triangulation of the grain centres, full and incremental.
+
+What is triangulated (see docs/network.md)
+------------------------------------------
+The grains live in a strip: x periodic with period lx, y between the outlet line y_out
+(bottom) and the inlet line y_in (top). The convex hull of an x-periodic point set is a
+horizontal band whose only boundary vertices are the topmost/bottommost grains, so its
+"Delaunay triangulation" would bridge the top row with edges of length lx. Instead this module
+triangulates the strip as the dual of the Voronoi tessellation *clipped to the strip*:
+
+    the Delaunay triangulation of the grains, their x-periodic images and their mirror
+    images across the inlet and outlet lines, restricted to the triangles whose three
+    vertices are real grains (each periodic triangle kept exactly once).
+
+Interior edges satisfy the usual empty-circumcircle test. The boundary ("hull") edges follow
+the grains nearest to each line: (a, b) is a top hull edge iff the circle centred on the inlet
+line through a and b contains no grain, i.e. iff the Voronoi edge between a and b reaches the
+line. There are no x boundaries. The real triangles form an annulus: V − E + T = 0.
+
+Ties (cocircular grains, e.g. a perfect square lattice) are broken deterministically by
+triangulating the sheared points (x + TIE_BREAK_SHEAR·y, y); every square of a perfect lattice
+then gets the same diagonal (from its bottom-right to its top-left corner). The incremental
+path uses the same sheared coordinates, so both paths define the same triangulation.
+
+Conventions
+-----------
+* ``triangles[t]`` is counter-clockwise; its vertex k sits at
+  ``positions[triangles[t, k]] + shifts[t, k] * (lx, 0)``. Canonical form: vertex 0 is the
+  smallest grain index of the triangle (rotation keeps counter-clockwise order) and
+  ``shifts[t, 0] == 0``.
+* ``edges[e] = (i, j)`` with i < j, each undirected periodic edge once; j's image as seen from
+  i is ``positions[j] + edge_shift[e] * (lx, 0)``.
+* ``edge_triangles[e] = (t0, t1)``; hull edges have ``t1 == -1``.
+* Shifts refer to the positions the triangulation was built or repaired with; pass positions
+  with any x wrapping you like, but the same ones to the geometry functions afterwards.
+
+Units: metres throughout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial import Delaunay
+
+from porenet.errors import InputError
+
+#: relative shear applied to x (x + ε·y) before all in-circle decisions (tie-break)
+TIE_BREAK_SHEAR = 1e-7
+#: relative tolerance of the in-circle test of the incremental path (det / |ab|⁴)
+INCIRCLE_RTOL = 1e-10
+#: value of the second return of :func:`repair` when it fell back to :func:`triangulate`
+REPAIR_FALLBACK = -1
+
+
+@dataclass
+class _IncState:
+    """Cached index arrays of the incremental path (internal; rebuilt after flips/wraps)."""
+
+    qidx: np.ndarray  # (4, Q) quad vertices, indices into grains + mirror points
+    off: np.ndarray  # (3, Q) x offsets (m) putting vertices 1..3 at their image near vertex 0
+    n_int: int  # the first n_int quads are the interior edges, then 3 blocks of n_hull
+    n_hull: int
+    msrc: np.ndarray  # (H,) grain mirrored for each hull edge (its vertex a)
+    m2l: np.ndarray  # (H,) twice the y of that hull edge's line, m
+    s4: float  # (mean spacing)^4, m^4, scale of the in-circle determinant
+    ref_x: np.ndarray  # (N,) x the shifts refer to, m
+
+
+@dataclass(frozen=True)
+class PeriodicTriangulation:
+    """An x-periodic triangulation of the grains between an inlet and an outlet line (m).
+
+    The first six fields are the public description (see the module docstring); the rest is
+    bookkeeping of the incremental path (:func:`repair`); treat every array as read-only.
+    """
+
+    lx: float
+    triangles: np.ndarray  # (T,3) int64, counter-clockwise
+    shifts: np.ndarray  # (T,3) int64, shifts[:,0] == 0
+    edges: np.ndarray  # (E,2) int64, i < j
+    edge_shift: np.ndarray  # (E,) int64
+    edge_triangles: np.ndarray  # (E,2) int64, -1 in column 1 for hull edges
+    #: inlet (top) and outlet (bottom) lines, m
+    y_in: float = math.inf
+    y_out: float = -math.inf
+    #: (T,3) edge index opposite vertex k of triangle t
+    tri_edges: np.ndarray | None = None
+    #: (E,4) grains (a, b, c, d): (a, b, c) is edge_triangles[e,0] counter-clockwise with c
+    #: opposite the edge, d the vertex of edge_triangles[e,1] opposite it (-1 on the hull)
+    edge_quad: np.ndarray | None = None
+    #: indices of the interior and of the hull edges
+    interior: np.ndarray | None = None
+    hull: np.ndarray | None = None
+    #: (H,) whether each hull edge is on the top (inlet) line, and the previous / next grain
+    #: along its boundary chain
+    hull_top: np.ndarray | None = None
+    hull_prev: np.ndarray | None = None
+    hull_next: np.ndarray | None = None
+    _inc: _IncState | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_grains(self) -> int:
+        return 0 if self._inc is None else int(self._inc.ref_x.shape[0])
+
+    @property
+    def hull_edges(self) -> np.ndarray:
+        """Indices of the boundary (top and bottom) edges."""
+        return np.flatnonzero(self.edge_triangles[:, 1] < 0)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _check_inputs(positions: np.ndarray, lx: float) -> np.ndarray:
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
+        raise InputError(f"positions must have shape (N, 2) with N >= 3, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise InputError("positions contain non-finite values")
+    if not (math.isfinite(lx) and lx > 0):
+        raise InputError(f"lx = {lx!r} m is out of range: allowed (0, inf) m")
+    return p
+
+
+def _default_lines(p: np.ndarray, lx: float) -> tuple[float, float]:
+    """Lines half a mean spacing beyond the extreme grains (used when none are given)."""
+    ymin, ymax = float(p[:, 1].min()), float(p[:, 1].max())
+    h = math.sqrt(lx * max(ymax - ymin, 1e-300) / p.shape[0])
+    return ymax + 0.5 * h, ymin - 0.5 * h
+
+
+def _sheared_x(p: np.ndarray) -> np.ndarray:
+    return p[:, 0] + TIE_BREAK_SHEAR * p[:, 1]
+
+
+def _min_image_shifts(x: np.ndarray, lx: float, tris: np.ndarray) -> np.ndarray:
+    """Shifts putting vertices 1, 2 of each triangle at their image nearest to vertex 0."""
+    xv = x[tris]
+    s = np.rint((xv[:, :1] - xv) / lx).astype(np.int64)
+    s[:, 0] = 0
+    return s
+
+
+def _edge_shift_from(x: np.ndarray, lx: float, edges: np.ndarray) -> np.ndarray:
+    return np.rint((x[edges[:, 0]] - x[edges[:, 1]]) / lx).astype(np.int64)
+
+
+def _canonical_rotation(
+    tris: np.ndarray, shifts: np.ndarray, tri_edges: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Rotate each triangle so that vertex 0 has the smallest (grain, shift); shifts[:,0] = 0."""
+    key = tris * 64 + (shifts + 32)
+    r = np.argmin(key, axis=1)
+    idx = (r[:, None] + np.arange(3)[None, :]) % 3
+    rows = np.arange(tris.shape[0])[:, None]
+    tris = tris[rows, idx]
+    shifts = shifts[rows, idx]
+    shifts = shifts - shifts[:, :1]
+    if tri_edges is not None:
+        tri_edges = tri_edges[rows, idx]
+    return tris, shifts, tri_edges
+
+
+def _build_topology(
+    tris: np.ndarray, shifts: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Edges (i<j), edge shifts, edge-triangle adjacency and tri_edges from triangles."""
+    t = tris.shape[0]
+    # edge opposite vertex k joins vertices k+1 and k+2
+    ga = np.concatenate([tris[:, 1], tris[:, 2], tris[:, 0]])
+    gb = np.concatenate([tris[:, 2], tris[:, 0], tris[:, 1]])
+    sa = np.concatenate([shifts[:, 1], shifts[:, 2], shifts[:, 0]])
+    sb = np.concatenate([shifts[:, 2], shifts[:, 0], shifts[:, 1]])
+    swap = (ga > gb) | ((ga == gb) & (sa > sb))
+    i = np.where(swap, gb, ga)
+    j = np.where(swap, ga, gb)
+    s = np.where(swap, sa - sb, sb - sa)
+    key = (i * n + j) * 64 + (s + 32)
+    uniq, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    if np.any(counts > 2):
+        raise RuntimeError("triangulation is not a manifold (an edge bounds > 2 triangles)")
+    e = uniq.shape[0]
+    edges = np.empty((e, 2), dtype=np.int64)
+    edge_shift = np.empty(e, dtype=np.int64)
+    edges[inv, 0] = i
+    edges[inv, 1] = j
+    edge_shift[inv] = s
+    tri_edges = inv.reshape(3, t).T.copy()
+    owner = np.tile(np.arange(t, dtype=np.int64), 3)
+    order = np.argsort(inv, kind="stable")
+    edge_triangles = np.full((e, 2), -1, dtype=np.int64)
+    first = np.ones(3 * t, dtype=bool)
+    sinv = inv[order]
+    first[1:] = sinv[1:] != sinv[:-1]
+    edge_triangles[sinv[first], 0] = owner[order][first]
+    edge_triangles[sinv[~first], 1] = owner[order][~first]
+    return edges, edge_shift, edge_triangles, tri_edges
+
+
+def _build_quads(
+    tris: np.ndarray, tri_edges: np.ndarray, edge_triangles: np.ndarray
+) -> np.ndarray:
+    e = edge_triangles.shape[0]
+    quad = np.full((e, 4), -1, dtype=np.int64)
+    t = tris.shape[0]
+    rows = np.arange(t)
+    for k in range(3):
+        eid = tri_edges[:, k]
+        a, b, c = tris[:, (k + 1) % 3], tris[:, (k + 2) % 3], tris[:, k]
+        is0 = edge_triangles[eid, 0] == rows
+        quad[eid[is0], 0] = a[is0]
+        quad[eid[is0], 1] = b[is0]
+        quad[eid[is0], 2] = c[is0]
+        quad[eid[~is0], 3] = c[~is0]
+    return quad
+
+
+def _hull_chains(
+    edges_quad: np.ndarray, hull: np.ndarray, px: np.ndarray, lx: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Top flag and previous / next chain grains of each hull edge.
+
+    In its counter-clockwise triangle (a, b, c) the third vertex c is left of a→b; on the top
+    boundary c lies below, so a→b runs towards −x; on the bottom boundary towards +x.
+    """
+    a = edges_quad[hull, 0]
+    b = edges_quad[hull, 1]
+    dx = px[b] - px[a]
+    dx -= lx * np.rint(dx / lx)
+    top = dx < 0
+    prev = np.full(hull.shape[0], -1, dtype=np.int64)
+    nxt = np.full(hull.shape[0], -1, dtype=np.int64)
+    for flag in (True, False):
+        sel = np.flatnonzero(top == flag)
+        start = {int(a[h]): h for h in sel}
+        end = {int(b[h]): h for h in sel}
+        if len(start) != sel.size or len(end) != sel.size:
+            raise RuntimeError("boundary chain is not a simple cycle")
+        for h in sel:
+            hn = start.get(int(b[h]))
+            hp = end.get(int(a[h]))
+            if hn is None or hp is None:
+                raise RuntimeError("boundary chain is not closed")
+            nxt[h] = b[hn]
+            prev[h] = a[hp]
+    return top, prev, nxt
+
+
+def _make_inc(
+    lx: float,
+    y_in: float,
+    y_out: float,
+    quad: np.ndarray,
+    interior: np.ndarray,
+    hull: np.ndarray,
+    hull_top: np.ndarray,
+    hull_prev: np.ndarray,
+    hull_next: np.ndarray,
+    x: np.ndarray,
+    s4: float,
+) -> _IncState:
+    """Quads of the vectorised test: interior edges, then the boundary tests.
+
+    For a hull edge (a, b) (counter-clockwise in its pore (a, b, k)) and a' the mirror image
+    of a across its line, the circle through (b, a, a') is the circle centred on the line
+    through a and b; it must not contain k, the previous grain of the chain nor the next one.
+    """
+    n = x.shape[0]
+    h = hull.shape[0]
+    qi = quad[interior].T
+    a, b, k = quad[hull, 0], quad[hull, 1], quad[hull, 2]
+    m = n + np.arange(h, dtype=np.int64)
+    blocks = [qi]
+    for v in (k, hull_prev, hull_next):
+        blocks.append(np.stack([b, a, m, v]))
+    qidx = np.ascontiguousarray(np.concatenate(blocks, axis=1))
+    src = np.concatenate([np.arange(n), a])
+    xs = x[src[qidx]]
+    off = np.ascontiguousarray(lx * np.rint((xs[:1] - xs[1:]) / lx))
+    m2l = 2.0 * np.where(hull_top, y_in, y_out)
+    return _IncState(
+        qidx=qidx,
+        off=off,
+        n_int=int(interior.shape[0]),
+        n_hull=int(h),
+        msrc=a.copy(),
+        m2l=m2l,
+        s4=s4,
+        ref_x=x.copy(),
+    )
+
+
+def _assemble(
+    lx: float,
+    y_in: float,
+    y_out: float,
+    tris: np.ndarray,
+    shifts: np.ndarray,
+    p: np.ndarray,
+) -> PeriodicTriangulation:
+    n = p.shape[0]
+    tris, shifts, _ = _canonical_rotation(tris, shifts)
+    edges, edge_shift, edge_triangles, tri_edges = _build_topology(tris, shifts, n)
+    quad = _build_quads(tris, tri_edges, edge_triangles)
+    interior = np.flatnonzero(edge_triangles[:, 1] >= 0)
+    hull = np.flatnonzero(edge_triangles[:, 1] < 0)
+    top, prev, nxt = _hull_chains(quad, hull, _sheared_x(p), lx)
+    s4 = (lx * (y_in - y_out) / n) ** 2
+    x = p[:, 0]
+    edge_dx = x[edges[:, 1]] + edge_shift * lx - x[edges[:, 0]]
+    inc = None  # the incremental path needs pores narrower than lx/2 (minimum image)
+    if edge_dx.size and np.abs(edge_dx).max() < 0.25 * lx:
+        inc = _make_inc(lx, y_in, y_out, quad, interior, hull, top, prev, nxt, x, s4)
+    return PeriodicTriangulation(
+        lx=float(lx),
+        triangles=tris,
+        shifts=shifts,
+        edges=edges,
+        edge_shift=edge_shift,
+        edge_triangles=edge_triangles,
+        y_in=float(y_in),
+        y_out=float(y_out),
+        tri_edges=tri_edges,
+        edge_quad=quad,
+        interior=interior,
+        hull=hull,
+        hull_top=top,
+        hull_prev=prev,
+        hull_next=nxt,
+        _inc=inc,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# full path
+
+
+def triangulate(
+    positions: np.ndarray,
+    lx: float,
+    y_in: float | None = None,
+    y_out: float | None = None,
+) -> PeriodicTriangulation:
+    """Full (reference) periodic Delaunay triangulation of grain centres (m).
+
+    ``positions`` (N, 2) in metres (x taken modulo ``lx``), ``lx`` the x period (m), ``y_in`` /
+    ``y_out`` the inlet (top) and outlet (bottom) lines (m), which must lie strictly above /
+    below every grain. When omitted they are put half a mean spacing beyond the extreme grains;
+    pass them explicitly in simulations (the lines travel with the centre of mass).
+
+    Qhull triangulates the grains, the x-images of grains near x = 0 and x = lx and the mirror
+    images of grains near the lines; a triangle is kept when its three vertices are real grains
+    and its smallest-index vertex is the original (not an image). Margins grow until every kept
+    circumcircle lies inside the region where all images are present.
+    """
+    p = _check_inputs(positions, lx)
+    lx = float(lx)
+    if y_in is None or y_out is None:
+        d_in, d_out = _default_lines(p, lx)
+        y_in = d_in if y_in is None else y_in
+        y_out = d_out if y_out is None else y_out
+    y_in, y_out = float(y_in), float(y_out)
+    if not (p[:, 1].max() < y_in and p[:, 1].min() > y_out):
+        raise InputError(
+            f"grains must lie strictly between the outlet line y_out = {y_out:.6g} m and the "
+            f"inlet line y_in = {y_in:.6g} m; grain y range is "
+            f"[{p[:, 1].min():.6g}, {p[:, 1].max():.6g}] m"
+        )
+    n = p.shape[0]
+    ly = y_in - y_out
+    q = np.floor(p[:, 0] / lx).astype(np.int64)  # given x = wrapped x + q·lx
+    xw = p[:, 0] - q * lx
+    xw[xw >= lx] -= lx  # rounding
+    y = p[:, 1]
+    xs = xw + TIE_BREAK_SHEAR * y  # sheared, the frame of every in-circle decision
+    h = math.sqrt(lx * ly / n)
+    margin = 4.0 * h
+    while True:
+        mx = min(margin, lx)
+        my = min(margin, ly)
+        full = margin >= max(lx, ly)
+        # real grains with x-images
+        g_list = [np.arange(n)]
+        s_list = [np.zeros(n, dtype=np.int64)]
+        left = np.flatnonzero(xs > lx - mx) if not full else np.arange(n)
+        right = np.flatnonzero(xs < mx) if not full else np.arange(n)
+        g_list += [left, right]
+        s_list += [np.full(left.size, -1, dtype=np.int64), np.full(right.size, 1, dtype=np.int64)]
+        g = np.concatenate(g_list)
+        s = np.concatenate(s_list)
+        X = xs[g] + s * lx
+        Y = y[g]
+        # mirrors across the lines of the x-extended set
+        top = np.flatnonzero(Y > y_in - my)
+        bot = np.flatnonzero(Y < y_out + my)
+        PX = np.concatenate([X, X[top], X[bot]])
+        PY = np.concatenate([Y, 2 * y_in - Y[top], 2 * y_out - Y[bot]])
+        G = np.concatenate([g, g[top], g[bot]])
+        S = np.concatenate([s, s[top], s[bot]])
+        real = np.zeros(PX.size, dtype=bool)
+        real[: g.size] = True
+        cx, cy = 0.5 * lx, 0.5 * (y_in + y_out)
+        dt = Delaunay(np.column_stack([PX - cx, PY - cy]))
+        simp = dt.simplices.astype(np.int64)
+        keep = real[simp].all(axis=1)
+        simp = simp[keep]
+        tg = G[simp]
+        ts = S[simp]
+        # canonical copy: smallest (grain, shift) vertex must be an original
+        key = tg * 64 + (ts + 32)
+        r = np.argmin(key, axis=1)
+        rows = np.arange(simp.shape[0])
+        keep = ts[rows, r] == 0
+        simp, tg, ts = simp[keep], tg[keep], ts[keep]
+        vx, vy = PX[simp], PY[simp]
+        # orientation
+        ax, ay = vx[:, 1] - vx[:, 0], vy[:, 1] - vy[:, 0]
+        bx, by = vx[:, 2] - vx[:, 0], vy[:, 2] - vy[:, 0]
+        cr = ax * by - ay * bx
+        if np.any(cr == 0.0):
+            raise RuntimeError("qhull returned a degenerate (zero-area) triangle")
+        flip = cr < 0
+        tg[flip, 1], tg[flip, 2] = tg[flip, 2].copy(), tg[flip, 1].copy()
+        ts[flip, 1], ts[flip, 2] = ts[flip, 2].copy(), ts[flip, 1].copy()
+        if full:
+            break
+        # circumcircles must lie inside the covered region
+        d2 = 2.0 * cr
+        a2, b2 = ax * ax + ay * ay, bx * bx + by * by
+        ux = (by * a2 - ay * b2) / d2
+        uy = (ax * b2 - bx * a2) / d2
+        rad = np.sqrt(ux * ux + uy * uy)
+        ccx, ccy = vx[:, 0] + ux, vy[:, 0] + uy
+        ok = (
+            (ccx - rad > -mx)
+            & (ccx + rad < lx + mx)
+            & (ccy + rad < y_in + my)
+            & (ccy - rad > y_out - my)
+        )
+        if np.all(ok):
+            break
+        margin *= 2.0
+    shifts = ts - q[tg]  # shifts relative to the given positions
+    tri = _assemble(lx, y_in, y_out, tg, shifts, p)
+    nv = np.unique(tri.triangles).size
+    if nv != n:
+        raise InputError(
+            f"{n - nv} grain(s) belong to no pore: the layer is too sparse between the lines "
+            f"y_out = {y_out:.6g} m and y_in = {y_in:.6g} m"
+        )
+    if n - tri.edges.shape[0] + tri.triangles.shape[0] != 0:
+        raise InputError(
+            "the triangulated layer is not a single periodic strip (V - E + T != 0); "
+            "the grains are too sparse between the lines"
+        )
+    return tri
+
+
+# --------------------------------------------------------------------------------------------
+# incremental path
+
+
+def _quad_tests(
+    px: np.ndarray, y: np.ndarray, inc: _IncState
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-circle determinant (< 0: vertex 3 inside the circle of the counter-clockwise
+    vertices 0, 1, 2) and the orientations of (0, 1, 2) and of (1, 0, 3), for every quad."""
+    pxe = np.concatenate((px, px[inc.msrc]))
+    ye = np.concatenate((y, inc.m2l - y[inc.msrc]))
+    qa, qb, qc, qd = inc.qidx
+    ob, oc, od = inc.off
+    xa = pxe[qa]
+    ya = ye[qa]
+    bx = pxe[qb] - xa + ob
+    cx = pxe[qc] - xa + oc
+    dx = pxe[qd] - xa + od
+    by = ye[qb] - ya
+    cy = ye[qc] - ya
+    dy = ye[qd] - ya
+    o0 = bx * cy - by * cx
+    o1 = dx * by - dy * bx
+    e2 = cx * dy - cy * dx
+    det = (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * o1 + (dx * dx + dy * dy) * o0
+    return det, o0, o1
+
+
+def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: np.ndarray) -> float:
+    """In-circle determinant of one interior quad (same sign convention as _quad_tests)."""
+    a, b, c, d = int(q[0]), int(q[1]), int(q[2]), int(q[3])
+    x0, y0 = px[a], y[a]
+
+    def rel(v: int) -> tuple[float, float]:
+        ddx = px[v] - x0
+        ddx -= lx * round(ddx / lx)
+        return ddx, y[v] - y0
+
+    bx, by = rel(b)
+    cx, cy = rel(c)
+    dx, dy = rel(d)
+    o0 = bx * cy - by * cx
+    o1 = dx * by - dy * bx
+    e2 = cx * dy - cy * dx
+    return (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * o1 + (dx * dx + dy * dy) * o0
+
+
+_EMPTY = np.zeros(0, dtype=np.int64)
+
+
+def _certify(
+    px: np.ndarray, y: np.ndarray, inc: _IncState
+) -> tuple[bool, np.ndarray, np.ndarray]:
+    """(boundary valid and unchanged, failing in-circle quads, inverted interior quads).
+
+    Quad indices refer to the interior edges (``tri.interior``).
+    """
+    det, o0, o1 = _quad_tests(px, y, inc)
+    ni, m = inc.n_int, inc.n_int + inc.n_hull
+    tol = -INCIRCLE_RTOL * inc.s4
+    if inc.n_hull and (
+        o0[ni:m].min() <= 0.0 or o1[ni:m].min() <= 0.0 or det[ni:].min() < tol
+    ):
+        return False, _EMPTY, _EMPTY
+    o = np.minimum(o0[:ni], o1[:ni])
+    if o.min() <= 0.0:
+        return True, np.flatnonzero(det[:ni] < tol), np.flatnonzero(o <= 0.0)
+    return True, np.flatnonzero(det[:ni] < tol), _EMPTY
+
+
+def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int) -> float:
+    bx = px[b] - px[a]
+    bx -= lx * round(bx / lx)
+    cx = px[c] - px[a]
+    cx -= lx * round(cx / lx)
+    return bx * (y[c] - y[a]) - (y[b] - y[a]) * cx
+
+
+class _Flipper:
+    """Edge flips on copies of the triangulation arrays (the rare path of :func:`repair`)."""
+
+    def __init__(self, tri: PeriodicTriangulation) -> None:
+        self.tris = tri.triangles.copy()
+        self.tri_edges = tri.tri_edges.copy()
+        self.edges = tri.edges.copy()
+        self.edge_tri = tri.edge_triangles.copy()
+        self.quad = tri.edge_quad.copy()
+        self.count = 0
+
+    def flip(self, e: int) -> tuple[int, int, int, int]:
+        """Flip interior edge e; return the four edges around the new quad."""
+        tris, tri_edges, edge_tri, quad = self.tris, self.tri_edges, self.edge_tri, self.quad
+        t0, t1 = int(edge_tri[e, 0]), int(edge_tri[e, 1])
+        a, b, c, d = (int(v) for v in quad[e])
+        kc = int(np.flatnonzero(tris[t0] == c)[0])
+        kd = int(np.flatnonzero(tris[t1] == d)[0])
+        e_bc = int(tri_edges[t0, (kc + 1) % 3])
+        e_ca = int(tri_edges[t0, (kc + 2) % 3])
+        e_ad = int(tri_edges[t1, (kd + 1) % 3])
+        e_db = int(tri_edges[t1, (kd + 2) % 3])
+        # quad a, d, b, c (counter-clockwise): new t0 = (a, d, c), new t1 = (d, b, c)
+        tris[t0] = (a, d, c)
+        tri_edges[t0] = (e, e_ca, e_ad)
+        tris[t1] = (d, b, c)
+        tri_edges[t1] = (e_bc, e, e_db)
+        self.edges[e] = (min(c, d), max(c, d))
+        quad[e] = (d, c, a, b)
+        # e_ad moves from t1 to t0 (opposite vertex c)
+        if edge_tri[e_ad, 0] == t1:
+            edge_tri[e_ad, 0] = t0
+            quad[e_ad, :3] = (a, d, c)
+        else:
+            edge_tri[e_ad, 1] = t0
+            quad[e_ad, 3] = c
+        # e_bc moves from t0 to t1 (opposite vertex d)
+        if edge_tri[e_bc, 0] == t0:
+            edge_tri[e_bc, 0] = t1
+            quad[e_bc, :3] = (b, c, d)
+        else:
+            edge_tri[e_bc, 1] = t1
+            quad[e_bc, 3] = d
+        # e_ca stays in t0 (opposite vertex now d), e_db stays in t1 (opposite vertex now c)
+        if edge_tri[e_ca, 0] == t0:
+            quad[e_ca, :3] = (c, a, d)
+        else:
+            quad[e_ca, 3] = d
+        if edge_tri[e_db, 0] == t1:
+            quad[e_db, :3] = (d, b, c)
+        else:
+            quad[e_db, 3] = c
+        self.count += 1
+        return e_ad, e_bc, e_ca, e_db
+
+
+def repair(tri: PeriodicTriangulation, positions: np.ndarray) -> tuple[PeriodicTriangulation, int]:
+    """Restore the Delaunay property of ``tri`` after the grains moved to ``positions`` (m).
+
+    Keeps the topology of ``tri`` and flips (Lawson) the interior edges whose in-circle test
+    fails, updating the arrays locally. Falls back to :func:`triangulate` (same lines) when a
+    triangle is inverted, a grain left the strip between the lines, a boundary chain changed
+    (a hull edge no longer passes its test against the mirror images, see the module
+    docstring), or the flips did not end in a valid Delaunay triangulation.
+
+    Returns ``(tri, n)``: ``n >= 0`` flips were performed, or ``n == REPAIR_FALLBACK`` (−1)
+    when the full triangulation was used. When nothing needs flipping the cost is one
+    vectorised in-circle/orientation test over the interior and hull edges.
+
+    Assumes every pore is narrower than lx/2 (minimum image); :func:`triangulate` checks it.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    inc = tri._inc
+    lx = tri.lx
+    if inc is None or p.shape != (inc.ref_x.shape[0], 2):
+        if inc is not None:
+            raise InputError(
+                f"positions have shape {p.shape}, the triangulation has "
+                f"{inc.ref_x.shape[0]} grains"
+            )
+        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    x = p[:, 0]
+    y = p[:, 1]
+    if y.max() >= tri.y_in or y.min() <= tri.y_out:
+        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    px = x + TIE_BREAK_SHEAR * y
+    wrapped = bool(np.abs(x - inc.ref_x).max() > 0.5 * lx)
+    if wrapped:
+        inc = _make_inc(
+            lx, tri.y_in, tri.y_out, tri.edge_quad, tri.interior, tri.hull, tri.hull_top,
+            tri.hull_prev, tri.hull_next, x, inc.s4,
+        )  # fmt: skip
+    ok, bad_q, inv_q = _certify(px, y, inc)
+    if not ok:
+        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    if bad_q.size == 0 and inv_q.size == 0:
+        if wrapped:
+            shifts = _min_image_shifts(x, lx, tri.triangles)
+            tris, shifts, tri_edges = _canonical_rotation(tri.triangles, shifts, tri.tri_edges)
+            new = replace(
+                tri,
+                triangles=tris,
+                shifts=shifts,
+                tri_edges=tri_edges,
+                edge_shift=_edge_shift_from(x, lx, tri.edges),
+                _inc=inc,
+            )
+            return new, 0
+        return replace(tri, _inc=replace(inc, ref_x=x.copy())), 0
+
+    # ---- rare path: flips on copies of the arrays, updated locally
+    fl = _Flipper(tri)
+    tol = -INCIRCLE_RTOL * inc.s4
+    max_flips = 10 * fl.edges.shape[0] + 100
+    # 1. untangle: an inverted pore whose vertex crossed an edge into the neighbouring pore is
+    #    fixed by flipping that edge (both new pores positive)
+    queue = [int(e) for e in tri.interior[inv_q]]
+    while queue:
+        e = queue.pop()
+        if fl.edge_tri[e, 1] < 0:
+            continue
+        a, b, c, d = (int(v) for v in fl.quad[e])
+        bad_now = _orient_one(px, y, lx, a, b, c) <= 0 or _orient_one(px, y, lx, b, a, d) <= 0
+        if not bad_now:
+            continue
+        if _orient_one(px, y, lx, a, d, c) > 0 and _orient_one(px, y, lx, d, b, c) > 0:
+            queue.extend(fl.flip(e))
+            if fl.count > max_flips:
+                return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    if inv_q.size:
+        inc = _make_inc(
+            lx, tri.y_in, tri.y_out, fl.quad, tri.interior, tri.hull, tri.hull_top,
+            tri.hull_prev, tri.hull_next, x, inc.s4,
+        )  # fmt: skip
+        ok, bad_q, inv_q = _certify(px, y, inc)
+        if not ok or inv_q.size:
+            return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    # 2. Lawson flips of the edges failing the in-circle test
+    stack = [int(e) for e in tri.interior[bad_q]]
+    while stack:
+        e = stack.pop()
+        if fl.edge_tri[e, 1] < 0 or _incircle_one(px, y, lx, fl.quad[e]) >= tol:
+            continue
+        stack.extend(fl.flip(e))
+        if fl.count > max_flips:
+            return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+
+    inc = _make_inc(
+        lx, tri.y_in, tri.y_out, fl.quad, tri.interior, tri.hull, tri.hull_top,
+        tri.hull_prev, tri.hull_next, x, inc.s4,
+    )  # fmt: skip
+    ok, bad_q, inv_q = _certify(px, y, inc)
+    if not ok or bad_q.size or inv_q.size:
+        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    shifts = _min_image_shifts(x, lx, fl.tris)
+    tris, shifts, tri_edges = _canonical_rotation(fl.tris, shifts, fl.tri_edges)
+    new = replace(
+        tri,
+        triangles=tris,
+        shifts=shifts,
+        tri_edges=tri_edges,
+        edges=fl.edges,
+        edge_shift=_edge_shift_from(x, lx, fl.edges),
+        edge_triangles=fl.edge_tri,
+        edge_quad=fl.quad,
+        _inc=inc,
+    )
+    return new, fl.count
+
+
+def topology_key(tri: PeriodicTriangulation) -> frozenset:
+    """Canonical, order-independent description of the triangles (grains and shifts).
+
+    Two triangulations of the same positions have equal keys iff they have the same periodic
+    triangles (hence the same edges and shifts).
+    """
+    tris, shifts, _ = _canonical_rotation(tri.triangles, tri.shifts)
+    arr = np.column_stack([tris, shifts[:, 1:]])
+    return frozenset(map(tuple, arr.tolist()))
+
+
+__all__ = [
+    "INCIRCLE_RTOL",
+    "REPAIR_FALLBACK",
+    "TIE_BREAK_SHEAR",
+    "PeriodicTriangulation",
+    "repair",
+    "topology_key",
+    "triangulate",
+]

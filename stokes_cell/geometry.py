@@ -1,0 +1,362 @@
+"""Geometry and meshing of the channel cell and of the simple-cubic array cell (gmsh OCC).
+
+Channel cell (the paper's throat cell)
+    box ``0 <= x <= w``, ``0 <= y <= d``, ``0 <= z <= l_cell`` minus a sphere of diameter
+    ``d (1 - eps)`` at its centre; the sphere leaves a gap ``eps d / 2`` to the bottom and top
+    planes. Optional symmetry-reduced half ``0 <= x <= w/2`` (the plane ``x = w/2`` through the
+    sphere centre is a mirror plane). ``sphere=False`` gives the empty channel (verification).
+
+Simple-cubic array cell
+    cube of side ``L`` minus a centred sphere of radius ``a``, solid fraction
+    ``c = 4 pi a^3 / (3 L^3)``.
+
+Meshes are built in *scaled* coordinates (lengths in units of ``d`` for the channel cell, of
+``L`` for the array cell) so that the OpenCASCADE tolerances (1e-7) are far below the smallest
+feature (the gap); the solver converts to SI (see :mod:`stokes_cell.permeability`).
+
+Facet tags (integers in :data:`FACET_TAGS`): ``bottom`` (y = 0), ``top`` (y = top), ``sides``
+(x faces, including the mirror plane of the half cell), ``inlet`` (z = 0), ``outlet``
+(z = length), ``sphere``. :data:`FACE_AXIS` gives the normal axis of each plane face.
+
+Mesh size: a single refinement parameter ``h`` (relative to ``d``, or to the sphere radius
+for the array cell). Every local size is ``h`` times a fixed profile, so meshes built with
+``h, h/r, h/r^2`` form a sequence with refinement ratio ``r`` (for Richardson extrapolation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from porenet.errors import InputError, require_range
+
+#: Default relative gap: sphere diameter is d (1 - DEFAULT_GAP). Provisional; the gap study
+#: of a later issue (kappa(eps) as eps -> 0) fixes the final value.
+DEFAULT_GAP = 0.02
+#: Default refinement parameter (far-field element size in units of d).
+DEFAULT_H = 0.18
+#: Default refinement parameter of the array cell (sizes in units of the sphere radius a).
+DEFAULT_ARRAY_H = 0.3
+#: Array cell: sphere-surface element size is ARRAY_SPHERE_SIZE * h * a.
+ARRAY_SPHERE_SIZE = 0.5
+
+FACET_TAGS: dict[str, int] = {
+    "bottom": 1,
+    "top": 2,
+    "sides": 3,
+    "inlet": 4,
+    "outlet": 5,
+    "sphere": 6,
+}
+#: Normal axis (0 = x, 1 = y, 2 = z) of each axis-aligned face.
+FACE_AXIS: dict[str, int] = {"bottom": 1, "top": 1, "sides": 0, "inlet": 2, "outlet": 2}
+
+# Size profile of the channel cell, in units of h*d: far field 1; sphere surface SPHERE_SIZE;
+# at the two contact points CONTACT_SIZE (the gap is resolved by a few elements at the default
+# h and eps), growing linearly with distance with slopes SPHERE_GROWTH / CONTACT_GROWTH.
+SPHERE_SIZE = 0.4
+SPHERE_GROWTH = 0.5
+CONTACT_GROWTH = 0.6
+
+
+def contact_size(gap: float) -> float:
+    """Element size at the contact points in units of h*d (scales with the gap height)."""
+    return min(SPHERE_SIZE, max(2.0 * gap, 0.02))
+
+
+@dataclass(frozen=True)
+class CellParams:
+    """Channel cell. SI units: ``d`` in m, ``mu`` in Pa s, ``dp`` (pressure drop over the
+    cell length, inlet minus outlet) in Pa.
+
+    ``w_over_d`` > 1; ``gap`` = eps in (0, 0.2]; ``length_over_width`` = l_cell / w > 0;
+    ``symmetry`` solves the half cell x in [0, w/2]; ``sphere=False`` is the empty channel.
+    """
+
+    w_over_d: float = 1.5
+    gap: float = DEFAULT_GAP
+    length_over_width: float = 1.0
+    d: float = 30e-6
+    mu: float = 1e-3
+    dp: float = 1.0
+    symmetry: bool = False
+    sphere: bool = True
+
+    def validate(self) -> CellParams:
+        require_range("w_over_d", self.w_over_d, 1.0, None, low_open=True)
+        require_range("gap", self.gap, 0.0, 0.2, low_open=True)
+        require_range("length_over_width", self.length_over_width, 0.0, None, low_open=True)
+        require_range("d", self.d, 0.0, None, low_open=True, unit="m")
+        require_range("mu", self.mu, 0.0, None, low_open=True, unit="Pa s")
+        if not (self.dp == self.dp) or self.dp == 0.0 or math.isinf(self.dp):
+            raise InputError(f"dp = {self.dp!r} Pa is out of range: allowed nonzero and finite")
+        return self
+
+    @property
+    def width(self) -> float:
+        """Full cell width w in m."""
+        return self.w_over_d * self.d
+
+    @property
+    def length(self) -> float:
+        """Cell length l_cell in m."""
+        return self.length_over_width * self.width
+
+
+@dataclass(frozen=True)
+class ArrayParams:
+    """Simple-cubic array cell: solid fraction ``c`` in (0, pi/6), cube side ``L`` (m),
+    viscosity ``mu`` (Pa s), pressure drop ``dp`` over one cell (Pa)."""
+
+    solid_fraction: float = 0.01
+    L: float = 1e-4
+    mu: float = 1e-3
+    dp: float = 1.0
+
+    def validate(self) -> ArrayParams:
+        require_range(
+            "solid_fraction", self.solid_fraction, 0.0, math.pi / 6, low_open=True, high_open=True
+        )
+        require_range("L", self.L, 0.0, None, low_open=True, unit="m")
+        require_range("mu", self.mu, 0.0, None, low_open=True, unit="Pa s")
+        if not (self.dp == self.dp) or self.dp == 0.0 or math.isinf(self.dp):
+            raise InputError(f"dp = {self.dp!r} Pa is out of range: allowed nonzero and finite")
+        return self
+
+    @property
+    def radius(self) -> float:
+        """Sphere radius a = L (3c / (4 pi))^(1/3) in m."""
+        return self.L * (3.0 * self.solid_fraction / (4.0 * math.pi)) ** (1.0 / 3.0)
+
+
+@dataclass(frozen=True)
+class MeshParams:
+    """Mesh resolution: the single refinement parameter ``h`` (relative size, > 0) and the
+    Taylor–Hood velocity degree (2: P2/P1, 3: P3/P2). ``h=None`` picks the default of the
+    geometry (:data:`DEFAULT_H` or :data:`DEFAULT_ARRAY_H`)."""
+
+    h: float | None = None
+    degree: int = 2
+
+    def validate(self) -> MeshParams:
+        if self.h is not None:
+            require_range("mesh_size", self.h, 0.0, 2.0, low_open=True)
+        if self.degree not in (2, 3):
+            raise InputError(f"degree = {self.degree!r} is out of range: allowed {{2, 3}}")
+        return self
+
+
+@dataclass
+class CellMesh:
+    """A distributed mesh with facet tags. Coordinates are scaled by ``scale`` (m)."""
+
+    mesh: object
+    facet_tags: object
+    scale: float
+    width: float  # extent of the computed domain in x, scaled units
+    height: float
+    length: float
+    tags: dict[str, int] = field(default_factory=lambda: dict(FACET_TAGS))
+    present: tuple[str, ...] = ()
+    h: float = 0.0
+    mesh_time: float = 0.0
+
+    @property
+    def num_cells(self) -> int:
+        tdim = self.mesh.topology.dim
+        return self.mesh.topology.index_map(tdim).size_global
+
+
+def _classify_faces(gmsh, vol_dimtags, ext: tuple[float, float, float]) -> dict[str, list[int]]:
+    """Name the boundary surfaces of the volume by their bounding boxes."""
+    occ = gmsh.model.occ
+    faces: dict[str, list[int]] = {k: [] for k in FACET_TAGS}
+    tol = 1e-5
+    for _, s in gmsh.model.getBoundary(vol_dimtags, oriented=False, combined=True):
+        x0, y0, z0, x1, y1, z1 = occ.getBoundingBox(2, abs(s))
+        if y1 - y0 < tol:
+            faces["bottom" if abs(y0) < 1e-3 else "top"].append(abs(s))
+        elif x1 - x0 < tol:
+            faces["sides"].append(abs(s))
+        elif z1 - z0 < tol:
+            faces["inlet" if abs(z0) < 1e-3 else "outlet"].append(abs(s))
+        else:
+            faces["sphere"].append(abs(s))
+    return faces
+
+
+def _size_field(gmsh, exprs: list[str]) -> None:
+    """Background size = min over MathEval expressions; no other size source."""
+    f = gmsh.model.mesh.field
+    ids = []
+    for e in exprs:
+        i = f.add("MathEval")
+        f.setString(i, "F", e)
+        ids.append(i)
+    m = f.add("Min")
+    f.setNumbers(m, "FieldsList", ids)
+    f.setAsBackgroundMesh(m)
+    for opt in (
+        "Mesh.MeshSizeExtendFromBoundary",
+        "Mesh.MeshSizeFromPoints",
+        "Mesh.MeshSizeFromCurvature",
+    ):
+        gmsh.option.setNumber(opt, 0)
+
+
+def _build(comm, builder, scale, ext, h) -> CellMesh:
+    """Run ``builder`` on rank 0 (it adds the OCC model and the size field), mesh, distribute."""
+    import time
+
+    import gmsh
+
+    from stokes_cell import _dolfinx as dx
+
+    t0 = time.perf_counter()
+    present: list[str] = []
+    if comm.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("cell")
+        try:
+            vol_dimtags = builder(gmsh)
+            gmsh.model.occ.synchronize()
+            faces = _classify_faces(gmsh, vol_dimtags, ext)
+            gmsh.model.addPhysicalGroup(3, [t for _, t in vol_dimtags], 1)
+            for name, tags in faces.items():
+                if tags:
+                    gmsh.model.addPhysicalGroup(2, tags, FACET_TAGS[name])
+                    gmsh.model.setPhysicalName(2, FACET_TAGS[name], name)
+                    present.append(name)
+            gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay
+            gmsh.model.mesh.generate(3)
+            gmsh.model.mesh.optimize("")
+        except Exception:
+            gmsh.finalize()
+            raise
+    present = comm.bcast(present, root=0)
+    try:
+        mesh, ft = dx.model_to_mesh(gmsh.model if comm.rank == 0 else None, comm, 0, gdim=3)
+    finally:
+        if comm.rank == 0:
+            gmsh.finalize()
+    dx.prepare_facets(mesh)
+    return CellMesh(
+        mesh=mesh,
+        facet_tags=ft,
+        scale=scale,
+        width=ext[0],
+        height=ext[1],
+        length=ext[2],
+        present=tuple(present),
+        h=h,
+        mesh_time=time.perf_counter() - t0,
+    )
+
+
+def create_cell_mesh(cell: CellParams, mesh: MeshParams | None = None, comm=None) -> CellMesh:
+    """Mesh the channel cell (coordinates in units of d). See the module docstring."""
+    from stokes_cell._dolfinx import MPI
+
+    cell.validate()
+    mesh = (mesh or MeshParams()).validate()
+    comm = comm or MPI.COMM_WORLD
+    h = mesh.h if mesh.h is not None else DEFAULT_H
+    w = cell.w_over_d
+    lz = cell.length_over_width * w
+    wx = w / 2 if cell.symmetry else w
+    xc, yc, zc = w / 2, 0.5, lz / 2
+    R = 0.5 * (1.0 - cell.gap)
+
+    def builder(gmsh):
+        occ = gmsh.model.occ
+        box = occ.addBox(0.0, 0.0, 0.0, wx, 1.0, lz)
+        exprs = [f"{h:.12g}"]
+        if not cell.sphere:
+            occ.synchronize()
+            _size_field(gmsh, exprs)
+            return [(3, box)]
+        sph = occ.addSphere(xc, yc, zc, R)
+        out, _ = occ.cut([(3, box)], [(3, sph)])
+        occ.synchronize()
+        hs, hc = SPHERE_SIZE * h, contact_size(cell.gap) * h
+        rs = f"Sqrt((x-{xc:.12g})^2+(y-{yc:.12g})^2+(z-{zc:.12g})^2)"
+        exprs.append(f"{hs:.12g}+{SPHERE_GROWTH:.12g}*Fabs({rs}-{R:.12g})")
+        for yp in (0.0, 1.0):
+            rc = f"Sqrt((x-{xc:.12g})^2+(y-{yp:.12g})^2+(z-{zc:.12g})^2)"
+            exprs.append(f"{hc:.12g}+{CONTACT_GROWTH:.12g}*{rc}")
+        _size_field(gmsh, exprs)
+        return out
+
+    return _build(comm, builder, cell.d, (wx, 1.0, lz), h)
+
+
+def create_array_mesh(array: ArrayParams, mesh: MeshParams | None = None, comm=None) -> CellMesh:
+    """Mesh the simple-cubic array cell (coordinates in units of L)."""
+    from stokes_cell._dolfinx import MPI
+
+    array.validate()
+    mesh = (mesh or MeshParams()).validate()
+    comm = comm or MPI.COMM_WORLD
+    h = mesh.h if mesh.h is not None else DEFAULT_ARRAY_H
+    a = array.radius / array.L
+    c0 = 0.5
+
+    def builder(gmsh):
+        occ = gmsh.model.occ
+        box = occ.addBox(0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
+        sph = occ.addSphere(c0, c0, c0, a)
+        out, _ = occ.cut([(3, box)], [(3, sph)])
+        occ.synchronize()
+        hs = ARRAY_SPHERE_SIZE * h * a
+        far = max(hs, min(8.0 * hs, 0.6 * h))
+        rs = f"Sqrt((x-{c0})^2+(y-{c0})^2+(z-{c0})^2)"
+        _size_field(gmsh, [f"{far:.12g}", f"{hs:.12g}+0.5*Fabs({rs}-{a:.12g})"])
+        return out
+
+    return _build(comm, builder, array.L, (1.0, 1.0, 1.0), h)
+
+
+def create_box_mesh(n: int, comm=None) -> CellMesh:
+    """Unit cube (scaled units = m) with n intervals per edge and the standard face tags
+    (verification by manufactured solutions)."""
+    import numpy as np
+
+    from stokes_cell import _dolfinx as dx
+
+    comm = comm or dx.MPI.COMM_WORLD
+    if n < 1:
+        raise InputError(f"n = {n!r} is out of range: allowed [1, inf)")
+    m = dx.create_unit_cube(comm, n)
+    fdim = m.topology.dim - 1
+    idx, val = [], []
+    planes = [
+        ("bottom", 1, 0.0),
+        ("top", 1, 1.0),
+        ("sides", 0, 0.0),
+        ("sides", 0, 1.0),
+        ("inlet", 2, 0.0),
+        ("outlet", 2, 1.0),
+    ]
+    seen: set[int] = set()
+    for name, ax, v in planes:
+        ents = dx.dolfinx.mesh.locate_entities_boundary(
+            m, fdim, lambda x, ax=ax, v=v: np.isclose(x[ax], v)
+        )
+        for e in ents:
+            if int(e) not in seen:
+                seen.add(int(e))
+                idx.append(int(e))
+                val.append(FACET_TAGS[name])
+    ft = dx.meshtags(m, fdim, idx, val)
+    dx.prepare_facets(m)
+    return CellMesh(
+        mesh=m,
+        facet_tags=ft,
+        scale=1.0,
+        width=1.0,
+        height=1.0,
+        length=1.0,
+        present=("bottom", "top", "sides", "inlet", "outlet"),
+        h=1.0 / n,
+    )

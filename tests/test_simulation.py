@@ -1,0 +1,153 @@
+"""The erosion loop end to end: invariants, resume identity, CLI behaviour."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from porenet.cli import main as porenet_main
+from porenet.contacts import overlaps
+from porenet.params import SimulationConfig
+from porenet.runner import resume_run, start_run
+from porenet.simulation import Simulation
+
+
+def small_config(**overrides) -> SimulationConfig:
+    base = {
+        "network.nx": 8,
+        "network.ny": 8,
+        "network.porosity": 0.71,
+        "network.seed": 3,
+        "run.max_steps": 60,
+        "run.checkpoint_every": 20,
+        "run.steady_window": 10,
+    }
+    base.update(overrides)
+    return SimulationConfig().with_overrides(base)
+
+
+def test_steps_keep_grains_apart_and_inside_the_lines():
+    sim = Simulation(small_config())
+    d = sim.diameter
+    for _ in range(40):
+        sim.step()
+        assert overlaps(sim.state.positions, d, sim.lx) <= 1e-9 * d
+        y = sim.state.positions[:, 1]
+        assert y.min() >= d / 2 * (1 - 1e-9) and y.max() <= sim.ly - d / 2 * (1 - 1e-9)
+        assert np.all((sim.state.positions[:, 0] >= 0) & (sim.state.positions[:, 0] < sim.lx))
+
+
+def test_flow_is_mass_conserving_each_step():
+    sim = Simulation(small_config())
+    for _ in range(5):
+        sim.step()
+        f = sim.flow
+        assert abs(f.inlet_flow - f.outlet_flow) <= 1e-10 * abs(f.inlet_flow)
+
+
+def test_perfect_lattice_stays_still_relative_to_its_centre_of_mass():
+    """A lattice whose grains have equal surroundings along x does not deform.
+
+    Centred rectangular lattice (every other row shifted by l0/2, so the Delaunay triangulation
+    is unique), periodic in x. Translation by l0 and the mirror x -> -x about a grain column
+    map the network onto itself, so every grain of a row feels the same drag and no grain moves
+    in x. (The rows next to the inlet and outlet lines see other throats than the interior
+    rows, so rows may still approach one another in y; there is no lattice whose grains all
+    have equal surroundings once the lines are there.)
+    """
+    from porenet.simulation import NetworkState
+
+    cfg = small_config(**{"network.nx": 8, "network.ny": 10, "network.disorder": 0.0})
+    l0 = cfg.spacing
+    j, i = np.divmod(np.arange(80), 8)
+    pos = np.column_stack([(i + 0.25 + 0.5 * (j % 2)) * l0, (j + 0.5) * l0])
+    state = NetworkState(step=0, time=0.0, positions=pos, velocities=np.zeros_like(pos))
+    sim = Simulation(cfg, state=state)
+    p0 = pos.copy()
+    for _ in range(5):
+        sim.step()
+    disp = sim.state.positions - p0
+    disp[:, 0] = (disp[:, 0] + sim.lx / 2) % sim.lx - sim.lx / 2
+    tol = 1e-9 * sim.diameter
+    assert np.abs(disp[:, 0]).max() <= tol
+    for r in range(10):
+        assert np.ptp(disp[j == r, 1]) <= tol
+    assert np.abs(disp[:, 1]).max() > 1e3 * tol  # the test is not vacuous: grains did move
+
+
+def test_resume_gives_the_uninterrupted_result(tmp_path):
+    cfg = small_config()
+    full = start_run(cfg, tmp_path / "full", progress=None)
+    part_cfg = cfg.with_overrides({"run.max_steps": 40})
+    start_run(part_cfg, tmp_path / "part", progress=None)
+    resumed = resume_run(tmp_path / "part", progress=None, max_steps=60)
+    a = np.load(tmp_path / "full" / "state_final.npz")
+    b = np.load(tmp_path / "part" / "state_final.npz")
+    assert full["steps"] == resumed["steps"]
+    np.testing.assert_array_equal(a["positions"], b["positions"])
+    np.testing.assert_array_equal(a["velocities"], b["velocities"])
+    assert full["kappa_macro"] == resumed["kappa_macro"]
+
+
+def test_run_folder_holds_what_reproduces_it(tmp_path):
+    start_run(small_config(**{"run.max_steps": 5}), tmp_path / "r", progress=None)
+    for name in ("config.toml", "provenance.json", "checkpoint.npz", "state_final.npz",
+                 "timeseries.csv", "summary.json"):
+        assert (tmp_path / "r" / name).is_file(), name
+    final = np.load(tmp_path / "r" / "state_final.npz")
+    assert final["positions"].shape == (64, 2)
+    assert final["box"].shape == (2,)
+    prov = json.loads((tmp_path / "r" / "provenance.json").read_text())
+    assert prov["seed"] == 3 and "versions" in prov
+
+
+def test_cli_network_json(capsys):
+    assert porenet_main(["network", "--porosity", "0.71", "--grains", "8", "--seed", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("kappa_over_kappa0", "porosity", "pores", "throats"):
+        assert key in out
+    assert out["pores"] > 0 and out["throats"] > out["pores"]
+    assert out["porosity"] == pytest.approx(0.71, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["network", "--porosity", "0.3", "--grains", "8"], "network.porosity = 0.3"),
+        (["network", "--porosity", "1.2", "--grains", "8"], "network.porosity = 1.2"),
+        (["network", "--grains", "1"], "network.nx = 1"),
+        (["network", "--grains", "8", "--pressure-drop", "-1"], "flow.pressure_drop = -1"),
+        (["network", "--grains", "8", "--curve", "/nonexistent.json"], "/nonexistent.json"),
+    ],
+)
+def test_cli_bad_input_exit_2(argv, needle, capsys):
+    assert porenet_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and needle in err
+    assert "Traceback" not in err
+
+
+def test_cli_run_bad_input_leaves_no_folder(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert porenet_main(["run", "--porosity", "0.2", "--out", str(out), "--quiet"]) == 2
+    assert not out.exists()
+
+
+def test_cli_run_resume_show_export(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["run", "--grains", "8", "--seed", "2", "--max-steps", "10", "--out", str(out), "--quiet", "--json"]
+    assert porenet_main(argv) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["steps"] == 10
+    assert porenet_main(["run", "--grains", "8", "--out", str(out), "--quiet"]) == 2  # occupied
+    capsys.readouterr()
+    assert porenet_main(["resume", str(out), "--max-steps", "20", "--quiet", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 20
+    assert porenet_main(["show", str(out), "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert (out / "configuration.png").stat().st_size > 1000
+    assert (out / "network.vtp").is_file() and shown["steps"] == 20
+    assert porenet_main(["export", str(out)]) == 0
+    assert (out / "network_openpnm.npz").is_file()

@@ -1,0 +1,169 @@
+"""Verification of the Taylor–Hood channel-cell solver (fast, default run, both routes)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gmsh")
+dx = pytest.importorskip("stokes_cell._dolfinx")
+
+from stokes_cell.geometry import (  # noqa: E402
+    ArrayParams,
+    CellParams,
+    MeshParams,
+    create_box_mesh,
+)
+from stokes_cell.permeability import (  # noqa: E402
+    darcy_check,
+    hasimoto_K,
+    make_cell_solver,
+    solve_array,
+    solve_cell,
+)
+from stokes_cell.problem import (  # noqa: E402
+    assemble_operator,
+    assemble_rhs,
+    errors,
+    manufactured_problem,
+)
+from stokes_cell.solvers import BlockSolver, SolverParams  # noqa: E402
+
+ufl = dx.ufl
+DIRECT = SolverParams(method="direct")
+
+
+def test_empty_channel_half_poiseuille_exact():
+    """No sphere: no-slip bottom, free-slip top, symmetric sides, pressure in/out.
+    kappa = d^2/3 and u_z = G/(2 mu) y (2d - y): P2 contains the solution exactly."""
+    cell = CellParams(w_over_d=1.5, sphere=False, dp=2.0, mu=1e-3)
+    cm, cs = make_cell_solver(cell, MeshParams(h=0.5), DIRECT)
+    try:
+        info = cs.solve({"inlet": cell.dp, "outlet": 0.0})
+        from stokes_cell.permeability import cell_result
+
+        r = cell_result(cell, cs, info, cell.dp)
+        assert abs(r.kappa_over_d2 * 3.0 - 1.0) < 1e-8
+        assert r.mass_defect < 1e-8
+        # profile in scaled coordinates (y in units of d, same mu and dp)
+        x = ufl.SpatialCoordinate(cm.mesh)
+        G = cell.dp / cm.length
+        ue = ufl.as_vector((0.0, 0.0, G / (2 * cell.mu) * x[1] * (2.0 - x[1])))
+        e = cs.pb.u - ue
+        comm = cm.mesh.comm
+        err = dx.assemble_scalar(dx.form(ufl.inner(e, e) * ufl.dx), comm)
+        ref = dx.assemble_scalar(dx.form(ufl.inner(ue, ue) * ufl.dx), comm)
+        assert math.sqrt(err / ref) < 1e-8
+        pe = cell.dp * (1.0 - x[2] / cm.length)
+        ep = cs.pb.p - pe
+        perr = dx.assemble_scalar(dx.form(ep * ep * ufl.dx), comm)
+        pref = dx.assemble_scalar(dx.form(pe * pe * ufl.dx), comm)
+        assert math.sqrt(perr / pref) < 1e-8
+    finally:
+        cs.destroy()
+
+
+def _mms_errors(n: int) -> dict[str, float]:
+    cm = create_box_mesh(n)
+    pb, ue, pe = manufactured_problem(cm, mu=1.0, degree=2)
+    A, P = assemble_operator(pb)
+    b = assemble_rhs(pb)
+    xu = A.getNestSubMatrix(0, 0).createVecRight()
+    xp = A.getNestSubMatrix(0, 1).createVecRight()
+    x = dx.PETSc.Vec().createNest([xu, xp])
+    from stokes_cell.problem import translation_near_nullspace
+
+    nns = translation_near_nullspace(pb, A.getNestSubMatrix(0, 0))
+    solver = BlockSolver(A, P, SolverParams(rtol=1e-12), near_nullspace=nns)
+    solver.solve(b, x)
+    dx.vec_to_function(xu, pb.u)
+    dx.vec_to_function(xp, pb.p)
+    solver.destroy()
+    return errors(pb, ue, pe)
+
+
+def test_manufactured_solution_rates():
+    """Observed rates over three refinements: 3 (u, L2), 2 (u, H1), 2 (p, L2)."""
+    ns = [4, 8, 16]
+    errs = [_mms_errors(n) for n in ns]
+    for key, expected in (("u_L2", 3.0), ("u_H1", 2.0), ("p_L2", 2.0)):
+        rates = [
+            math.log(errs[i][key] / errs[i + 1][key]) / math.log(ns[i + 1] / ns[i])
+            for i in range(len(ns) - 1)
+        ]
+        print(key, [e[key] for e in errs], rates)
+        assert abs(rates[-1] - expected) < 0.3, (key, rates)
+
+
+def test_simple_cubic_array_matches_hasimoto():
+    """K = F/(6 pi mu a U) within 1 % of Hasimoto's dilute series at c = 0.01 (where the
+    series' next terms are ~1e-5)."""
+    c = 0.01
+    r = solve_array(ArrayParams(solid_fraction=c), MeshParams(h=0.4), SolverParams(rtol=1e-9))
+    assert abs(r.K / hasimoto_K(c) - 1.0) < 0.01, (r.K, hasimoto_K(c))
+    assert r.mass_defect < 1e-6
+
+
+def test_darcy_kappa_independent_of_dp():
+    """kappa independent of dp to 1e-8 over four decades; U linear in dp through 0."""
+    chk = darcy_check(
+        CellParams(w_over_d=1.5), (1e-2, 1e-1, 1.0, 1e1, 1e2), MeshParams(h=0.45), DIRECT
+    )
+    assert chk.max_rel_spread < 1e-8
+    assert chk.r2 > 1.0 - 1e-12
+    assert abs(chk.intercept) < 1e-8 * abs(chk.slope) * 100.0
+
+
+def test_symmetry_half_cell_matches_full_cell():
+    """The plane x = w/2 through the sphere centre is a mirror plane: the half cell gives the
+    full cell's kappa within the discretization error (meshes differ, same h)."""
+    mp = MeshParams(h=0.3)
+    full = solve_cell(CellParams(w_over_d=1.5), mp, DIRECT)
+    half = solve_cell(CellParams(w_over_d=1.5, symmetry=True), mp, DIRECT)
+    assert abs(half.kappa / full.kappa - 1.0) < 5e-3, (half.kappa, full.kappa)
+
+
+def test_direct_and_iterative_agree():
+    cell = CellParams(w_over_d=1.5)
+    mp = MeshParams(h=0.4)
+    rd = solve_cell(cell, mp, DIRECT)
+    ri = solve_cell(cell, mp, SolverParams(method="iterative", rtol=1e-10))
+    assert abs(ri.kappa / rd.kappa - 1.0) < 1e-6
+    assert ri.iterations > 1
+    assert ri.residual < 1e-6
+
+
+def test_gamg_velocity_preconditioner_agrees():
+    """GAMG (block size 3, translation near-null space) exists on both routes."""
+    cell = CellParams(w_over_d=2.0, gap=0.1)
+    mp = MeshParams(h=0.5)
+    rd = solve_cell(cell, mp, DIRECT)
+    rg = solve_cell(cell, mp, SolverParams(method="iterative", amg="gamg", rtol=1e-10))
+    assert abs(rg.kappa / rd.kappa - 1.0) < 1e-6
+
+
+def test_solver_failure_raises():
+    from porenet.errors import SolverError
+
+    with pytest.raises(SolverError, match="did not converge"):
+        solve_cell(CellParams(), MeshParams(h=0.5), SolverParams(max_it=3))
+
+
+def test_parameters_validated():
+    from porenet.errors import InputError
+
+    for kw, name in (
+        ({"w_over_d": 1.0}, "w_over_d"),
+        ({"gap": 0.0}, "gap"),
+        ({"gap": 0.21}, "gap"),
+        ({"length_over_width": -1.0}, "length_over_width"),
+    ):
+        with pytest.raises(InputError, match=name):
+            CellParams(**kw).validate()
+    with pytest.raises(InputError, match="mesh_size"):
+        MeshParams(h=0.0).validate()
+    with pytest.raises(InputError, match="solid_fraction"):
+        ArrayParams(solid_fraction=0.6).validate()
+    assert np.isfinite(hasimoto_K(0.01))

@@ -1,0 +1,260 @@
+"""Periodic-strip Delaunay triangulation: full path, incremental repair, invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from porenet.errors import InputError
+from porenet.lattice import regularized_random_network
+from porenet.params import NetworkParams
+from porenet.triangulation import (
+    REPAIR_FALLBACK,
+    PeriodicTriangulation,
+    repair,
+    topology_key,
+    triangulate,
+)
+
+D = 30e-6
+
+
+def rrn(nx=10, ny=10, seed=0, disorder=1.0, porosity=0.71):
+    pos, (lx, ly) = regularized_random_network(
+        NetworkParams(nx=nx, ny=ny, seed=seed, disorder=disorder, porosity=porosity), D
+    )
+    return pos, lx, ly
+
+
+def vertex_coords(tri: PeriodicTriangulation, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return pos[tri.triangles, 0] + tri.shifts * tri.lx, pos[tri.triangles, 1]
+
+
+def check_invariants(tri: PeriodicTriangulation, pos: np.ndarray) -> None:
+    n = pos.shape[0]
+    t, e = tri.triangles.shape[0], tri.edges.shape[0]
+    # each periodic simplex once, canonical form
+    assert len(topology_key(tri)) == t
+    assert np.all(tri.shifts[:, 0] == 0)
+    assert np.all(tri.triangles[:, 0] == tri.triangles.min(axis=1))
+    # Euler on the periodic strip (annulus) and edge/face incidence
+    assert n - e + t == 0
+    hull = tri.edge_triangles[:, 1] < 0
+    assert 3 * t == 2 * e - hull.sum()
+    assert np.array_equal(np.flatnonzero(hull), tri.hull)
+    # each boundary chain is a closed cycle through distinct grains
+    for flag in (True, False):
+        h = tri.hull[tri.hull_top == flag]
+        assert h.size > 0
+        ends = tri.edge_quad[h, :2]
+        assert np.unique(ends[:, 0]).size == h.size == np.unique(ends[:, 1]).size
+        assert set(ends[:, 0]) == set(ends[:, 1])
+    # edges: i < j, unique, every grain has >= 2 neighbours
+    assert np.all(tri.edges[:, 0] < tri.edges[:, 1])
+    keys = set(map(tuple, np.column_stack([tri.edges, tri.edge_shift]).tolist()))
+    assert len(keys) == e
+    deg = np.bincount(tri.edges.ravel(), minlength=n)
+    assert deg.min() >= 2
+    # counter-clockwise with positive area
+    vx, vy = vertex_coords(tri, pos)
+    area = 0.5 * (
+        (vx[:, 1] - vx[:, 0]) * (vy[:, 2] - vy[:, 0])
+        - (vy[:, 1] - vy[:, 0]) * (vx[:, 2] - vx[:, 0])
+    )
+    assert area.min() > 0
+    # the triangles tile one period of the strip between the boundary chains
+    assert area.sum() < tri.lx * (tri.y_in - tri.y_out)
+    # edge_triangles / tri_edges consistent
+    for k in range(3):
+        eid = tri.tri_edges[:, k]
+        rows = np.arange(t)
+        assert np.all((tri.edge_triangles[eid, 0] == rows) | (tri.edge_triangles[eid, 1] == rows))
+
+
+def brute_force_empty_circles(tri: PeriodicTriangulation, pos: np.ndarray) -> None:
+    """No grain, periodic image or mirror image (across the lines) inside any circumcircle."""
+    lx = tri.lx
+    xs = np.concatenate([pos[:, 0] + s * lx for s in (-1, 0, 1)])
+    ys = np.tile(pos[:, 1], 3)
+    cloud = np.column_stack(
+        [
+            np.concatenate([xs, xs, xs]),
+            np.concatenate([ys, 2 * tri.y_in - ys, 2 * tri.y_out - ys]),
+        ]
+    )
+    vx, vy = vertex_coords(tri, pos)
+    for t in range(tri.triangles.shape[0]):
+        a = np.array([vx[t, 0], vy[t, 0]])
+        b = np.array([vx[t, 1], vy[t, 1]]) - a
+        c = np.array([vx[t, 2], vy[t, 2]]) - a
+        dd = 2 * (b[0] * c[1] - b[1] * c[0])
+        u = np.array(
+            [
+                (c[1] * b @ b - b[1] * c @ c) / dd,
+                (b[0] * c @ c - c[0] * b @ b) / dd,
+            ]
+        )
+        r = np.hypot(*u)
+        dist = np.hypot(*(cloud - (a + u)).T)
+        assert dist.min() >= r * (1 - 1e-6), f"triangle {t} is not Delaunay"
+
+
+def test_perfect_square_lattice():
+    nx, ny = 6, 5
+    pos, lx, ly = rrn(nx, ny, disorder=0.0)
+    tri = triangulate(pos, lx, ly, 0.0)
+    check_invariants(tri, pos)
+    assert tri.triangles.shape[0] == 2 * nx * (ny - 1)
+    assert tri.edges.shape[0] == nx * ny + 2 * nx * (ny - 1)
+    assert tri.hull.size == 2 * nx
+    assert tri.hull_top.sum() == nx
+    # ties broken the same way everywhere: every diagonal runs bottom-right -> top-left
+    l0 = lx / nx
+    dx = pos[tri.edges[:, 1], 0] + tri.edge_shift * lx - pos[tri.edges[:, 0], 0]
+    dy = pos[tri.edges[:, 1], 1] - pos[tri.edges[:, 0], 1]
+    lengths = np.hypot(dx, dy) / l0
+    diag = np.isclose(lengths, np.sqrt(2))
+    assert np.allclose(lengths[~diag], 1.0)
+    assert diag.sum() == nx * (ny - 1)
+    assert np.all(np.sign(dx[diag]) == -np.sign(dy[diag]))
+    brute_force_empty_circles(tri, pos)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("porosity", [0.57, 0.80])
+def test_random_network_invariants_and_delaunay(seed, porosity):
+    pos, lx, ly = rrn(9, 8, seed=seed, porosity=porosity)
+    tri = triangulate(pos, lx, ly, 0.0)
+    check_invariants(tri, pos)
+    brute_force_empty_circles(tri, pos)
+
+
+def test_hull_follows_the_grains_not_the_convex_hull():
+    """Boundary edges join neighbouring grains of the outer rows (no lx-long bridges)."""
+    pos, lx, ly = rrn(12, 6, seed=5)
+    tri = triangulate(pos, lx, ly, 0.0)
+    h = tri.hull
+    dx = pos[tri.edges[h, 1], 0] + tri.edge_shift[h] * lx - pos[tri.edges[h, 0], 0]
+    assert np.abs(dx).max() < 2.0 * lx / 12
+    assert tri.hull_top.sum() == 12 and (~tri.hull_top).sum() == 12  # the top and bottom rows
+
+
+@pytest.mark.parametrize("offset", [0.123, 0.5, 0.999])
+def test_x_shift_gives_the_same_triangulation(offset):
+    pos, lx, ly = rrn(8, 8, seed=7)
+    tri = triangulate(pos, lx, ly, 0.0)
+    moved = pos.copy()
+    moved[:, 0] = np.mod(moved[:, 0] + offset * lx, lx)
+    tri2 = triangulate(moved, lx, ly, 0.0)
+
+    def pairs(t, p):
+        dx = p[t.edges[:, 1], 0] + t.edge_shift * lx - p[t.edges[:, 0], 0]
+        dy = p[t.edges[:, 1], 1] - p[t.edges[:, 0], 1]
+        return {(int(i), int(j)): w for (i, j), w in zip(t.edges, np.hypot(dx, dy), strict=True)}
+
+    a, b = pairs(tri, pos), pairs(tri2, moved)
+    assert a.keys() == b.keys()
+    assert np.allclose([a[k] for k in a], [b[k] for k in a], rtol=1e-12)
+
+
+def test_unwrapped_positions_are_accepted():
+    pos, lx, ly = rrn(6, 6, seed=1)
+    moved = pos.copy()
+    moved[::3, 0] += 2 * lx
+    moved[1::3, 0] -= lx
+    tri = triangulate(moved, lx, ly, 0.0)
+    check_invariants(tri, moved)
+    assert len(topology_key(tri)) == len(topology_key(triangulate(pos, lx, ly, 0.0)))
+
+
+def test_topology_key_ignores_triangle_order():
+    pos, lx, ly = rrn(6, 6, seed=4)
+    tri = triangulate(pos, lx, ly, 0.0)
+    perm = np.random.default_rng(0).permutation(tri.triangles.shape[0])
+    rot = PeriodicTriangulation(
+        lx=lx,
+        triangles=np.roll(tri.triangles[perm], 1, axis=1),
+        shifts=np.roll(tri.shifts[perm], 1, axis=1) + 3,
+        edges=tri.edges,
+        edge_shift=tri.edge_shift,
+        edge_triangles=tri.edge_triangles,
+    )
+    assert topology_key(rot) == topology_key(tri)
+
+
+def test_default_lines_and_bad_input():
+    pos, lx, ly = rrn(5, 5, seed=2)
+    tri = triangulate(pos, lx)
+    assert tri.y_in > pos[:, 1].max() and tri.y_out < pos[:, 1].min()
+    check_invariants(tri, pos)
+    with pytest.raises(InputError, match="strictly between"):
+        triangulate(pos, lx, y_in=pos[:, 1].max(), y_out=0.0)
+    with pytest.raises(InputError, match="shape"):
+        triangulate(pos[:, :1], lx)
+    with pytest.raises(InputError, match="lx"):
+        triangulate(pos, -1.0)
+    with pytest.raises(InputError, match="non-finite"):
+        triangulate(np.full((4, 2), np.nan), lx)
+
+
+def test_repair_without_motion_is_a_no_op():
+    pos, lx, ly = rrn(10, 10, seed=3)
+    tri = triangulate(pos, lx, ly, 0.0)
+    tri2, n = repair(tri, pos)
+    assert n == 0 and topology_key(tri2) == topology_key(tri)
+
+
+def test_repair_follows_x_wrapping():
+    pos, lx, ly = rrn(8, 8, seed=3)
+    tri = triangulate(pos, lx, ly, 0.0)
+    moved = pos.copy()
+    moved[:, 0] = np.mod(moved[:, 0] + 0.3 * lx, lx)  # many grains wrap
+    tri2, n = repair(tri, moved)
+    assert n == 0
+    ref = triangulate(moved, lx, ly, 0.0)
+    assert topology_key(tri2) == topology_key(ref)
+    assert np.array_equal(tri2.edge_shift[np.lexsort(tri2.edges.T)],
+                          ref.edge_shift[np.lexsort(ref.edges.T)])  # fmt: skip
+
+
+def random_run(seed: int, steps: int, amplitude: float, nx: int = 10) -> tuple[int, int]:
+    """Random small displacements; repair must equal triangulate at every step."""
+    pos, lx, ly = rrn(nx, nx, seed=seed)
+    l0 = lx / nx
+    rng = np.random.default_rng(seed + 1000)
+    lo, hi = 0.5 * D, ly - 0.5 * D
+    tri = triangulate(pos, lx, ly, 0.0)
+    flips = fallbacks = 0
+    for _ in range(steps):
+        pos = pos + rng.normal(0.0, amplitude * l0, pos.shape)
+        pos[:, 0] = np.mod(pos[:, 0], lx)
+        pos[:, 1] = np.where(pos[:, 1] < lo, 2 * lo - pos[:, 1], pos[:, 1])
+        pos[:, 1] = np.where(pos[:, 1] > hi, 2 * hi - pos[:, 1], pos[:, 1])
+        tri, n = repair(tri, pos)
+        ref = triangulate(pos, lx, ly, 0.0)
+        assert topology_key(tri) == topology_key(ref)
+        if n == REPAIR_FALLBACK:
+            fallbacks += 1
+        else:
+            flips += n
+    check_invariants(tri, pos)
+    return flips, fallbacks
+
+
+def test_repair_equals_full_over_a_long_run():
+    flips, fallbacks = random_run(seed=1, steps=300, amplitude=0.01)
+    assert flips > 100  # the run does exercise the flips
+    assert fallbacks <= 5
+
+
+def test_repair_with_large_steps_falls_back_and_stays_correct():
+    flips, fallbacks = random_run(seed=2, steps=60, amplitude=0.05)
+    assert fallbacks > 0 and flips > 0
+
+
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000))
+def test_repair_equals_full_random_seeds(seed):
+    random_run(seed=seed, steps=60, amplitude=0.02, nx=8)

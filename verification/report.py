@@ -1,0 +1,342 @@
+"""The reproducibility report: runs a preset, analyses it, writes Markdown + PNG into docs/.
+
+    python -m verification report --preset quick   # a few minutes: docs/report/quick/
+    python -m verification report --preset paper   # the paper's set-up: docs/report/paper/
+
+The runs go to ``out/report/<preset>/`` (not committed; a rerun skips finished runs), the
+report to ``docs/report/<preset>/``: ``index.md``, the figures ``conf_*.png`` (paper Fig. 6),
+``grud.png`` (Fig. 7), ``kappa_p.png`` (Fig. 8), ``k2.png`` (Fig. 5) and ``numbers.json``.
+Nothing in the report is typed in by hand: every number comes from the runs, the shipped
+permeability curve, or the paper's text (quoted as such).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from porenet.analysis import (
+    PAPER_FIT_A,
+    PAPER_FIT_B,
+    delta_sensitivity,
+    fit_inverse_log,
+    histogram_peaks,
+    mean_histogram,
+    pair_angles,
+    touching_pairs,
+)
+from porenet.curve import PermeabilityCurve
+from porenet.io import provenance, read_npz, write_json_atomic, write_text_atomic
+from porenet.params import SimulationConfig
+from porenet.sweep import run_folder, run_sweep, tasks_for
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: what the paper says, quoted from its Section III (for the comparison table)
+PAPER = {
+    "peaks": {
+        0.57: "most frequent ≈ 90°; secondary ≈ 25° and 155°",
+        0.71: "≈ 60° and 120°",
+        0.80: "no evident preferential direction: flat between 50° and 130°",
+    },
+    "steps": {0.57: 11000, 0.71: 30000, 0.80: 140000},
+    "a": PAPER_FIT_A,
+    "b": PAPER_FIT_B,
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    grains: int
+    realizations: int
+    porosities: tuple[float, ...]
+    max_steps: int
+    figure_porosities: tuple[float, ...] = (0.57, 0.71, 0.80)
+    sensitivity_porosity: float = 0.71
+    sensitivity_realizations: int = 2
+    deltas: tuple[float, ...] = (0.001, 0.01, 0.03, 0.1)
+    overrides: dict = field(default_factory=dict)
+
+    def config(self) -> SimulationConfig:
+        base = {"network.nx": self.grains, "network.ny": self.grains,
+                "run.max_steps": self.max_steps}
+        base.update(self.overrides)
+        return SimulationConfig().with_overrides(base)
+
+
+PRESETS = {
+    "quick": Preset("quick", grains=16, realizations=2, porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
+                    max_steps=3000),
+    "paper": Preset("paper", grains=40, realizations=5,
+                    porosities=(0.57, 0.60, 0.63, 0.66, 0.69, 0.71, 0.74, 0.77, 0.80),
+                    max_steps=20000, sensitivity_realizations=5),
+    # the smallest end-to-end run, for the test suite
+    "tiny": Preset("tiny", grains=6, realizations=2, porosities=(0.57, 0.71, 0.80), max_steps=30,
+                   sensitivity_realizations=1, deltas=(0.01, 0.1)),
+}
+
+
+def _final_positions(folder: Path) -> np.ndarray:
+    return read_npz(folder / "state_final.npz")["positions"]
+
+
+def _summary(folder: Path) -> dict:
+    return json.loads((folder / "summary.json").read_text())
+
+
+def _angles_for(folders: list[Path], d: float, lx: float, delta: float) -> list[np.ndarray]:
+    out = []
+    for f in folders:
+        pos = _final_positions(f)
+        out.append(pair_angles(pos, touching_pairs(pos, d, lx, delta), lx))
+    return out
+
+
+def _md_table(header: list[str], rows: list[list]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> dict:
+    """κ/κ0 mean ± standard error, steps and status per porosity."""
+    stats = {}
+    for phi in porosities:
+        summaries = [_summary(run_folder(out, phi, s)) for s in seeds]
+        k = np.array([s["kappa_over_kappa0"] for s in summaries])
+        stats[phi] = {
+            "kappa_ratio_mean": float(k.mean()),
+            "kappa_ratio_se": float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else float("nan"),
+            "steps_mean": float(np.mean([s["steps"] for s in summaries])),
+            "steady": int(sum(s["status"] == "steady" for s in summaries)),
+            "runs": len(summaries),
+            "wall_time_s": float(sum(s["wall_time_s"] for s in summaries)),
+            "touching_pairs_mean": float(np.mean([s["touching_pairs"] for s in summaries])),
+        }
+    return stats
+
+
+def build_report(preset_name: str = "quick", jobs: int = 2, runs_dir: Path | None = None,
+                 docs_dir: Path | None = None, log=print) -> Path:
+    t_start = time.perf_counter()
+    preset = PRESETS[preset_name]
+    runs = Path(runs_dir or ROOT / "out" / "report" / preset.name)
+    docs = Path(docs_dir or ROOT / "docs" / "report" / preset.name)
+    config = preset.config()
+    curve = PermeabilityCurve.load(config.curve or None)
+    d = config.grains.diameter
+    seeds = list(range(1, preset.realizations + 1))
+
+    # 1. the main sweep -----------------------------------------------------------------------
+    main_runs = runs / "main"
+    log(f"report[{preset.name}]: {len(preset.porosities)} porosities × {preset.realizations} "
+        f"realizations, {preset.grains}×{preset.grains} grains → {main_runs}")
+    run_sweep(config, tasks_for(main_runs, list(preset.porosities), preset.realizations), jobs=jobs)
+
+    # 2. analysis -----------------------------------------------------------------------------
+    from porenet.analysis import DEFAULT_DELTA
+
+    hist, peaks = {}, {}
+    lx_of = {}
+    for phi in preset.porosities:
+        lx_of[phi] = config.with_overrides({"network.porosity": phi}).box[0]
+    for phi in preset.figure_porosities:
+        folders = [run_folder(main_runs, phi, s) for s in seeds]
+        hist[phi] = mean_histogram(_angles_for(folders, d, lx_of[phi], DEFAULT_DELTA), bins=36)
+        peaks[phi] = histogram_peaks(hist[phi], fold=True)
+    kstats = _porosity_stats(config, main_runs, preset.porosities, seeds)
+    phis = np.array(preset.porosities)
+    kmean = np.array([kstats[p]["kappa_ratio_mean"] for p in preset.porosities])
+    kse = np.array([kstats[p]["kappa_ratio_se"] for p in preset.porosities])
+    sigma = kse if np.all(np.isfinite(kse)) and np.all(kse > 0) else None
+    fit = fit_inverse_log(phis, kmean, sigma=sigma)
+
+    # 3. figures --------------------------------------------------------------------------------
+    from porenet.network import render_run
+    from porenet.plotting import plot_histograms, plot_kappa_vs_porosity, plot_permeability_curve
+
+    docs.mkdir(parents=True, exist_ok=True)
+    conf_pngs = {}
+    for phi in preset.figure_porosities:
+        folder = run_folder(main_runs, phi, seeds[0])
+        png = render_run(folder)
+        target = docs / f"conf_{phi:.2f}.png"
+        target.write_bytes(png.read_bytes())
+        conf_pngs[phi] = target.name
+    plot_histograms(docs / "grud.png", hist)
+    plot_kappa_vs_porosity(docs / "kappa_p.png", phis, kmean, kse, fit)
+    table = curve.table_arrays() if hasattr(curve, "table_arrays") else None
+    w = np.array([r["w_over_d"] for r in curve.table])
+    kap = np.array([r["kappa_over_d2"] for r in curve.table]) / curve.kappa0_over_d2
+    rel = np.array([r["rel_error"] for r in curve.table])
+    lo, hi = curve.polynomial_range
+    plot_permeability_curve(docs / "k2.png", w, kap, rel,
+                            lambda x: np.polyval(np.asarray(curve.polynomial)[::-1], x), (lo, hi),
+                            interpolant=curve.kappa_ratio)
+    _ = table
+
+    # 4. sensitivity ------------------------------------------------------------------------------
+    sens_phi = preset.sensitivity_porosity
+    sens_seeds = seeds[: preset.sensitivity_realizations]
+    sens_rows = []
+
+    def sens_case(label: str, overrides: dict):
+        cfg = config.with_overrides(overrides)
+        folder = runs / "sensitivity" / label
+        run_sweep(cfg, tasks_for(folder, [sens_phi], len(sens_seeds)), jobs=jobs)
+        folders = [run_folder(folder, sens_phi, s) for s in sens_seeds]
+        h = mean_histogram(_angles_for(folders, d, lx_of.get(sens_phi, cfg.box[0]), DEFAULT_DELTA), bins=36)
+        pk = histogram_peaks(h, fold=True)
+        ks = [_summary(f)["kappa_over_kappa0"] for f in folders]
+        return [label, ", ".join(f"{a:.0f}°" for a in pk.angles[:3]), float(np.mean(ks)),
+                float(np.mean([_summary(f)["touching_pairs"] for f in folders]))]
+
+    base_folders = [run_folder(main_runs, sens_phi, s) for s in sens_seeds]
+    base_h = mean_histogram(_angles_for(base_folders, d, lx_of[sens_phi], DEFAULT_DELTA), bins=36)
+    sens_rows.append(["reference", ", ".join(f"{a:.0f}°" for a in histogram_peaks(base_h, fold=True).angles[:3]),
+                      float(np.mean([_summary(f)["kappa_over_kappa0"] for f in base_folders])),
+                      float(np.mean([_summary(f)["touching_pairs"] for f in base_folders]))])
+    frac = config.dynamics.max_step_fraction
+    sens_rows.append(sens_case("dt_halved", {"dynamics.max_step_fraction": frac / 2,
+                                             "dynamics.dt": config.dynamics.dt / 2,
+                                             "run.max_steps": 2 * preset.max_steps,
+                                             "run.steady_window": 2 * config.run.steady_window}))
+    dp = config.flow.pressure_drop
+    sens_rows.append(sens_case("pressure_x10", {"flow.pressure_drop": 10 * dp}))
+    sens_rows.append(sens_case("pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
+    alt_curve = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
+    if alt_curve.is_file():
+        sens_rows.append(sens_case("cell_length_2w", {"curve": str(alt_curve)}))
+    delta_table = delta_sensitivity([_final_positions(f) for f in base_folders], d, lx_of[sens_phi],
+                                    list(preset.deltas))
+
+    # 5. the document -------------------------------------------------------------------------------
+    wall = time.perf_counter() - t_start
+    run_wall = sum(v["wall_time_s"] for v in kstats.values())
+    numbers = {
+        "preset": asdict(replace(preset, overrides=dict(preset.overrides))),
+        "config": config.to_dict(),
+        "peaks": {str(p): [float(a) for a in peaks[p].angles] for p in peaks},
+        "kappa": {str(p): v for p, v in kstats.items()},
+        "fit": {"a": fit.a, "b": fit.b, "a_err": fit.a_err, "b_err": fit.b_err,
+                "phi_divergence": fit.phi_divergence, "phi_divergence_err": fit.phi_divergence_err,
+                "chi2_reduced": fit.chi2_reduced, "method": fit.method},
+        "sensitivity": sens_rows,
+        "wall_time_s": wall,
+        "curve_provisional": bool(curve.provisional),
+        "provenance": provenance(),
+    }
+    write_json_atomic(docs / "numbers.json", numbers)
+    write_text_atomic(docs / "index.md", _markdown(preset, config, curve, kstats, peaks, fit,
+                                                    conf_pngs, sens_rows, delta_table, wall,
+                                                    run_wall, numbers["provenance"]))
+    log(f"report[{preset.name}]: wrote {docs / 'index.md'} in {wall:.0f} s")
+    return docs / "index.md"
+
+
+def _markdown(preset, config, curve, kstats, peaks, fit, conf_pngs, sens_rows, delta_table, wall,
+              run_wall, prov) -> str:
+    d = config.grains.diameter
+    lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
+    lines += [
+        f"Generated by `make report PRESET={preset.name}` (`python -m verification report --preset "
+        f"{preset.name}`) in {wall:.0f} s wall time on this machine ({run_wall:.0f} s of run time "
+        "summed over runs). Every number below is computed by the code at the commit given in the "
+        "provenance section; the paper's values are quoted from its text.",
+        "",
+    ]
+    if curve.provisional:
+        lines += ["> **The permeability curve used here is PROVISIONAL** (`porenet/data/"
+                  "permeability_curve.json` says so): the throat conductances do not yet come from "
+                  "the computed Stokes cell. Treat every number as a test of the pipeline, not as a "
+                  "result.", ""]
+    lines += [
+        "## Set-up", "",
+        _md_table(["quantity", "value"], [
+            ["grains", f"{preset.grains}×{preset.grains}"],
+            ["realizations per porosity", preset.realizations],
+            ["porosities", ", ".join(f"{p:.2f}" for p in preset.porosities)],
+            ["d, ρ, μ", f"{d:g} m, {config.grains.density:g} kg/m³, {config.fluid.viscosity:g} Pa·s"],
+            ["Δp", f"{config.flow.pressure_drop:g} Pa"],
+            ["step cap", preset.max_steps],
+            ["steady state", f"max COM-frame displacement over {config.run.steady_window} steps "
+                             f"< {config.run.steady_tol:g}·d"],
+            ["time step", f"adaptive={config.dynamics.adaptive}, ≤ {config.dynamics.dt:g} s, "
+                          f"≤ {config.dynamics.max_step_fraction:g}·d per step"],
+        ]), "",
+        "## Final configurations (paper Fig. 6, `conf`)", "",
+    ]
+    for phi, png in conf_pngs.items():
+        s = kstats[phi]
+        lines.append(f"![φ = {phi:.2f}]({png})")
+        lines.append("")
+        lines.append(f"φ = {phi:.2f}: mean {s['steps_mean']:.0f} steps, {s['steady']}/{s['runs']} "
+                     f"runs steady (paper: {PAPER['steps'].get(phi, '—')} steps).")
+        lines.append("")
+    lines += ["## Angle histograms of touching pairs (paper Fig. 7, `grud`)", "",
+              "![histograms](grud.png)", "",
+              _md_table(["φ", "our peaks (folded to [0°, 90°]; α and 180° − α)", "paper"],
+                        [[f"{p:.2f}", ", ".join(f"{a:.0f}°" for a in peaks[p].angles) or "none",
+                          PAPER["peaks"].get(p, "—")] for p in peaks]), ""]
+    lines += ["## Macroscopic permeability vs porosity (paper Fig. 8, `kappa_p`)", "",
+              "![kappa vs porosity](kappa_p.png)", "",
+              _md_table(["φ", "κ_macro/κ0", "± s.e.", "runs steady"],
+                        [[f"{p:.2f}", v["kappa_ratio_mean"], v["kappa_ratio_se"],
+                          f"{v['steady']}/{v['runs']}"] for p, v in kstats.items()]), "",
+              _md_table(["fit κ/κ0 = (a + b ln φ)⁻¹", "ours", "paper"], [
+                  ["a", f"{fit.a:.3g} ± {fit.a_err:.2g}", PAPER["a"]],
+                  ["b", f"{fit.b:.3g} ± {fit.b_err:.2g}", PAPER["b"]],
+                  ["φ where κ diverges, exp(−a/b)",
+                   f"{fit.phi_divergence:.3g} ± {fit.phi_divergence_err:.2g}",
+                   f"{np.exp(-PAPER['a'] / PAPER['b']):.3g}"],
+              ]), ""]
+    lines += ["## The cell's permeability curve (paper Fig. 5, `k2`)", "", "![k2](k2.png)", "",
+              f"κ0 = {curve.kappa0_over_d2:.5g}·d²; quartic fitted on w/d ∈ "
+              f"[{curve.polynomial_range[0]}, {curve.polynomial_range[1]}]; the network uses the "
+              "monotone interpolant of the table over the whole range (see docs/flow.md).", ""]
+    lines += ["## Sensitivity", "",
+              f"At φ = {preset.sensitivity_porosity:.2f}, {preset.sensitivity_realizations} "
+              "realizations each (same seeds as the main runs):", "",
+              _md_table(["case", "histogram peaks (folded)", "κ_macro/κ0", "touching pairs"],
+                        sens_rows), "",
+              "Touching tolerance δ (same final states, pairs with distance ≤ d(1 + δ)):", "",
+              delta_table.to_markdown(), ""]
+    lines += ["## Comparison with the paper", "", _discussion(preset, peaks, fit, kstats), ""]
+    lines += ["## Provenance", "", _md_table(["item", "value"], [
+        ["commit", prov["commit"]],
+        *[[k, v] for k, v in prov["versions"].items()],
+        ["curve provisional", curve.provisional],
+        ["seeds", f"1 … {preset.realizations} per porosity"],
+    ]), "", "The resolved configuration of each run is `config.toml` in its run folder "
+        f"(`out/report/{preset.name}/`); `numbers.json` beside this page holds every number shown."]
+    return "\n".join(lines) + "\n"
+
+
+def _discussion(preset, peaks, fit, kstats) -> str:
+    parts = []
+    if preset.grains < 40 or preset.realizations < 5:
+        parts.append(f"This preset is smaller than the paper's ({preset.grains}×{preset.grains} "
+                     f"grains, {preset.realizations} realizations instead of 40×40 and 5): the "
+                     "histograms are noisier and finite-size effects of the inlet and outlet "
+                     "lines are larger. The paper preset (`make report PRESET=paper`) is the one "
+                     "to compare.")
+    not_steady = [p for p, v in kstats.items() if v["steady"] < v["runs"]]
+    if not_steady:
+        parts.append("Runs that hit the step cap before the steady-state criterion: φ = "
+                     + ", ".join(f"{p:.2f}" for p in not_steady)
+                     + "; their statistics describe the state at the cap.")
+    parts.append(f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
+                 f"against the paper's a = {PAPER['a']}, b = {PAPER['b']}; the porosity where "
+                 f"our fit diverges is {fit.phi_divergence:.3g} (paper's: "
+                 f"{np.exp(-PAPER['a'] / PAPER['b']):.3g}).")
+    return "\n\n".join(parts)
