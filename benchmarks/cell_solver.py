@@ -33,9 +33,22 @@ SIZES = {"30k": 0.19, "150k": 0.088, "500k": 0.05}
 
 
 def peak_mb(comm) -> float:
-    """Sum over ranks of the peak resident set size so far (MB)."""
+    """Sum over ranks of the peak resident set size of the process so far (MB; cumulative
+    over the run, so it includes earlier, smaller stages)."""
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return comm.allreduce(kb, op=dx.MPI.SUM) / 1024.0
+
+
+def rss_mb(comm) -> float:
+    """Sum over ranks of the current resident set size (MB), taken while the solver's data
+    (AMG hierarchy or LU factors) is alive: the memory this stage holds."""
+    try:
+        with open("/proc/self/statm") as fh:
+            pages = int(fh.read().split()[1])
+        mb = pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        mb = float("nan")
+    return comm.allreduce(mb, op=dx.MPI.SUM)
 
 
 def run_size(label: str, h: float, args, comm) -> dict:
@@ -63,6 +76,7 @@ def run_size(label: str, h: float, args, comm) -> dict:
         "total_s": cs.timings["solver_setup"] + time.perf_counter() - t0,
         "iterations": info.iterations,
         "kappa_over_d2": cell_result(cell, cs, info, cell.dp).kappa_over_d2,
+        "rss_mb": rss_mb(comm),
         "peak_mb": peak_mb(comm),
     }
     if row["dofs"] <= args.mumps_max_dofs:
@@ -83,11 +97,13 @@ def run_size(label: str, h: float, args, comm) -> dict:
         dx.vec_to_function(xu, cs.pb.u)
         dx.vec_to_function(xp, cs.pb.p)
         k_direct = cell_result(cell, cs, info, cell.dp).kappa_over_d2
+        mem_direct = rss_mb(comm)
         row["direct"] = {
             "setup_s": t_fact,
             "solve_s": t_solve,
             "total_s": t_fact + t_solve,
             "kappa_over_d2": k_direct,
+            "rss_mb": mem_direct,
             "peak_mb": peak_mb(comm),
         }
         row["speedup"] = row["direct"]["total_s"] / row["iterative"]["total_s"]
@@ -103,16 +119,16 @@ def run_size(label: str, h: float, args, comm) -> dict:
 def table(rows: list[dict]) -> str:
     head = (
         f"{'size':>5} {'DOFs':>8} {'mesh s':>7} {'asm s':>6} | {'MINRES s':>8} "
-        f"{'its':>4} {'peak MB':>8} | {'MUMPS s':>8} {'peak MB':>8} | {'speedup':>7}"
+        f"{'its':>4} {'RSS MB':>8} | {'MUMPS s':>8} {'RSS MB':>8} | {'speedup':>7}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         it, d = r["iterative"], r["direct"]
-        ds = f"{d['total_s']:8.2f} {d['peak_mb']:8.0f}" if d else f"{'skipped':>8} {'':>8}"
+        ds = f"{d['total_s']:8.2f} {d['rss_mb']:8.0f}" if d else f"{'skipped':>8} {'':>8}"
         sp = f"{r['speedup']:7.1f}" if d else f"{'-':>7}"
         lines.append(
             f"{r['label']:>5} {r['dofs']:>8} {r['mesh_s']:7.2f} {r['assembly_s']:6.2f} | "
-            f"{it['total_s']:8.2f} {it['iterations']:>4} {it['peak_mb']:8.0f} | {ds} | {sp}"
+            f"{it['total_s']:8.2f} {it['iterations']:>4} {it['rss_mb']:8.0f} | {ds} | {sp}"
         )
     return "\n".join(lines)
 
@@ -137,6 +153,8 @@ def main(argv=None) -> int:
         print()
         print(f"w/d = 1.5, eps = 0.02, P2/P1, {comm.size} rank(s), AMG {resolve_amg(args.amg)}")
         print(table(rows))
+        print("times: MINRES/MUMPS = solver set-up + solve; RSS = resident memory summed over")
+        print("ranks while the solver is alive (peak_mb in the JSON is the cumulative peak)")
         for r in rows:
             if r["direct"] is None:
                 print(f"{r['label']}: MUMPS skipped ({r['direct_skipped']})")

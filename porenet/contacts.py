@@ -10,17 +10,23 @@ ones. It is a projection: the corrected end positions are (to the iteration tole
 admissible configuration nearest to the proposed one, with corrections along the contact normals
 only, split equally between the two grains of a pair (equal masses) and given to the grain alone
 at a wall. A grain driven obliquely into another therefore keeps its tangential motion and loses
-its normal one (frictionless sliding). The iteration is a Jacobi sweep over all violated pair
-constraints at once (corrections averaged over each grain's active constraints, over-relaxed),
-followed by the wall constraints, repeated until every pair distance is ≥ d(1 − tol/2). Pair
-candidates come from a periodic :class:`scipy.spatial.cKDTree` of the start positions with radius
-d + 2·m, m ≥ the largest final displacement (the list is rebuilt if corrections push a grain
-further), so no pair that can touch is missed.
+its normal one (frictionless sliding). Each round runs a few Jacobi sweeps over the violated pair
+constraints (corrections averaged over each grain's active constraints), followed by the wall
+constraints, and then, if pairs are still violated, one Newton step: the linearised problem
+solved on its dual by a sparse primal–dual active-set method, or, when that cycles (redundant
+contacts in jammed clusters make the multipliers non-unique), by MPRGP, a projected conjugate
+gradient method for bound-constrained QPs; if neither converges the step is dropped and plain
+Jacobi sweeps continue. Rounds repeat until every pair distance is
+≥ d(1 − tol/2). Pair candidates come from a Verlet list (:class:`NeighbourList`, a periodic
+:class:`scipy.spatial.cKDTree`) that contains every pair closer than d + 2·m, m ≥ the largest
+final displacement (rebuilt if corrections push a grain further), so no pair that can touch is
+missed. ``docs/dynamics.md`` has the details and the measured costs.
 
 Guarantee. If the start configuration is admissible (every pair distance ≥ d(1 − tol), every
-centre within the walls) the result is admissible: after the iteration cap, every grain of a
-pair that still overlaps has its displacement halved (after four halvings set to zero) and the
-check is repeated; a pair of grains both at their start positions is admissible, so this ends.
+centre within the walls) the result is admissible: after ``max_iterations`` sweeps, every grain
+of a pair that still overlaps has its displacement halved (after four halvings set to zero) and
+the check is repeated; a pair of grains both at their start positions is admissible, so this
+ends.
 :attr:`ContactResult.n_scaled_back` counts such grains (zero in normal operation).
 
 :func:`remove_approach_velocity` makes the velocities consistent with the contacts: the
@@ -33,14 +39,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize as optimize
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from porenet.errors import InputError, require_range
 
-_DEBUG = False
 __all__ = [
     "ContactResult",
     "NeighbourList",
@@ -88,8 +92,9 @@ def candidate_pairs(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs (i, j), i < j, with centre distance < ``radius`` (m), periodic in x with period lx.
 
-    Returns ``(i, j, shift)`` where ``shift`` (m) is the multiple of lx to subtract from
-    x_i − x_j to get the minimum-image separation. Requires radius < lx/2 (one image per pair).
+    Returns ``(i, j, shift)``, sorted by (i, j), where ``shift`` (m) is the multiple of lx to
+    subtract from x_i − x_j to get the minimum-image separation. Requires radius < lx/2 (one
+    image per pair).
     """
     pos = np.asarray(positions, dtype=np.float64)
     n = pos.shape[0]
@@ -109,9 +114,12 @@ def candidate_pairs(
     ly = 2.0 * (span + radius) + 1.0 * max(radius, 1e-300)
     data = np.column_stack((x, y - ymin))
     tree = cKDTree(data, boxsize=(lx, ly), balanced_tree=False, compact_nodes=False)
-    pairs = tree.query_pairs(radius, output_type="ndarray")
-    i = pairs[:, 0].astype(np.intp, copy=False)
-    j = pairs[:, 1].astype(np.intp, copy=False)
+    pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.intp, copy=False)
+    # canonical order (by i, then j): results never depend on the tree's traversal order, so a
+    # reused NeighbourList and a fresh search give bit-identical corrections (resume identity)
+    pairs = pairs[np.argsort(pairs[:, 0] * n + pairs[:, 1], kind="stable")]
+    i = pairs[:, 0]
+    j = pairs[:, 1]
     shift = lx * np.round((pos[i, 0] - pos[j, 0]) / lx)
     return i, j, shift
 
@@ -150,7 +158,8 @@ class NeighbourList:
             drift = float(np.sqrt((mv * mv).sum(axis=1)).max()) if pos.shape[0] else 0.0
             valid = 2.0 * (reach + drift) <= self._radius - d
         if not valid:
-            self._radius = d + max(self.skin * d, 4.0 * reach)
+            need = d + 2.0 * reach * (1.0 + 1e-9)
+            self._radius = max(need, min(d + max(self.skin * d, 4.0 * reach), 0.49 * self.lx))
             self._i, self._j, _ = candidate_pairs(pos, self._radius, lx)
             self._ref = pos.copy()
             self.n_builds += 1
@@ -201,7 +210,8 @@ def resolve_contacts(
     *,
     pinned: np.ndarray | None = None,
     neighbours: NeighbourList | None = None,
-    max_iterations: int = 200,
+    max_iterations: int = 2000,
+    stall_window: int = 100,
     jacobi_sweeps: int = 4,
     relaxation: float = 1.0,
     contact_gap: float = 1e-6,
@@ -217,7 +227,8 @@ def resolve_contacts(
     across steps (strongly recommended in a run; without it a tree is built every call). When
     nothing touches, ``dx`` is returned unchanged (bit for bit) apart from wall clamping.
     ``contact_gap`` (relative to d) decides which pairs and walls are reported as in contact.
-    ``max_iterations`` caps the projection sweeps before the fallback.
+    ``max_iterations`` caps the projection sweeps before the fallback; the fallback also starts
+    when the largest overlap has not halved over ``stall_window`` sweeps (a jammed cluster).
     """
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim != 2 or pos.shape[1] != 2:
@@ -273,7 +284,9 @@ def resolve_contacts(
         return i, j, shift, sep0, weight[i] / wsum, weight[j] / wsum
 
     builds0 = neighbours.n_builds
+    proposal = step.copy()
     reach = max(magnitude(step), 1e-3 * d)
+    reach_cap = max(reach, (0.49 * lx - d) / 2.0)
     i, j, shift, sep0, share_i, share_j = pairs_for(reach)
     if sep0.shape[0]:
         d2 = (sep0 * sep0).sum(axis=1)
@@ -285,7 +298,10 @@ def resolve_contacts(
             )
 
     iterations = 0
+    history: list[float] = []
+    stalled = False
     newton_steps = 0
+    try_newton = jacobi_sweeps >= 0
     converged = False
     while True:
         q = pos + step
@@ -297,7 +313,12 @@ def resolve_contacts(
             if m <= reach:
                 converged = True
                 break
-            reach = 1.5 * m
+            if m > reach_cap:
+                # corrections pushed a grain further than the periodic box can search:
+                # give up the projection and scale back the proposal instead
+                step = proposal.copy()
+                break
+            reach = min(1.5 * m, reach_cap)
             i, j, shift, sep0, share_i, share_j = pairs_for(reach)
             continue
         if iterations >= max_iterations:
@@ -312,19 +333,27 @@ def resolve_contacts(
         p0 = pos[grains]
         st = step[grains]
         mob = mobile[grains]
-        for sweep in range(jacobi_sweeps + 1):
+        inner = jacobi_sweeps + 1 if try_newton else 200
+        for sweep in range(inner):
             lq = p0 + st
             s_ = _separation(lq, li, lj, wshift)
             dd = (s_ * s_).sum(axis=1)
             if not (dd < dist_ok * dist_ok).any() or iterations >= max_iterations:
                 break
-            iterations += 1
-            if sweep == jacobi_sweeps:
-                # Jacobi is slow on chains and piles: a Newton (active-set) step instead
-                newton_steps += 1
-                _active_set_projection(p0, st, li, lj, wshift, mob, d, target, ylo, yhi)
-                _clamp_walls(p0[:, 1], st, ylo, yhi, mob)
+            # stall detection: the largest overlap must halve every `stall_window` sweeps
+            history.append(d - np.sqrt(dd.min()))
+            if len(history) > 2 * stall_window and history[-1] > 0.5 * history[-1 - stall_window]:
+                stalled = True
                 break
+            iterations += 1
+            if try_newton and sweep == jacobi_sweeps:
+                # Jacobi is slow on chains and piles: try a Newton (active-set) step instead
+                newton_steps += 1
+                if _active_set_projection(p0, st, li, lj, wshift, mob, d, target, ylo, yhi) > 0:
+                    _clamp_walls(p0[:, 1], st, ylo, yhi, mob)
+                    break
+                try_newton = False  # it cycled: plain sweeps from here on
+                continue
             act = dd < d * d
             ia, ja = li[act], lj[act]
             sa = s_[act]
@@ -344,12 +373,16 @@ def resolve_contacts(
             st[:, 1] += scale * (np.bincount(ia, ci[:, 1], ng) - np.bincount(ja, cj[:, 1], ng))
             _clamp_walls(p0[:, 1], st, ylo, yhi, mob)
         step[grains] = st
+        if stalled:
+            break
 
     scaled_back = 0
     if not converged:
         # guaranteed fallback: shrink the displacements of grains in still-violated pairs
         m = magnitude(step)
-        if m > reach:
+        if m > reach_cap:
+            step = proposal.copy()  # its reach is covered by the first candidate list
+        elif m > reach:
             reach = m
             i, j, shift, sep0, share_i, share_j = pairs_for(reach)
         floor2 = np.minimum(dist_ok * dist_ok, (sep0 * sep0).sum(axis=1))
@@ -404,16 +437,21 @@ def _active_set_projection(
     target: float,
     ylo: float,
     yhi: float,
-    max_active_set: int = 8,
+    max_active_set: int = 20,
+    reg: float = 1e-8,
+    max_dual_size: int = 4000,
+    max_direct_size: int = 20000,
 ) -> int:
     """One Newton step of the projection on a working set (grain-local arrays; ``st`` updated).
 
     Linearises every pair constraint at the current end positions q = p0 + st,
     n_k·(c_i − c_j) ≥ target − |q_i − q_j|, and the wall constraints of grains near a wall, and
     solves min ½Σ|c|² (equal masses, pinned grains fixed) under them by a primal–dual active
-    set method on the dual: (A_S A_Sᵀ) λ_S = g_S, λ ≥ 0, A c ≥ g with c = Aᵀλ. The outward
+    set method on the dual: (A_S A_Sᵀ) λ_S = g_S, λ ≥ 0, A c ≥ g with c = Aᵀλ, and by
+    :func:`_mprgp` on min ½|Aᵀλ|² − gᵀλ, λ ≥ 0 when the active set cycles. The outward
     normal constraint is a half-plane inside the admissible set |q_i − q_j| ≥ d, so a solution
-    of the linearised problem is admissible for those pairs. Returns the active-set iterations.
+    of the linearised problem is admissible for those pairs. Returns the iterations used, negated
+    (and ``st`` left unchanged) when neither method converged.
     """
     ng = p0.shape[0]
     q = p0 + st
@@ -446,6 +484,8 @@ def _active_set_projection(
         )
     )
     nc = kp + wl.size + wh.size
+    if nc > max_direct_size:
+        return -1  # a cluster this large is left to the sweeps (and the fallback)
     a = sp.csr_matrix((vals, (rows, cols)), shape=(nc, 2 * ng))
     g = np.concatenate((g_pair, ylo - q[wl, 1], q[wh, 1] - yhi))
     gs = g / d  # dimensionless: λ and slacks in units of d
@@ -458,37 +498,95 @@ def _active_set_projection(
         lam[:] = 0.0
         if idx.size:
             a_s = a[idx]
-            mat = (a_s @ a_s.T).tocsc() + 1e-12 * sp.identity(idx.size, format="csc")
+            mat = (a_s @ a_s.T).tocsc() + reg * sp.identity(idx.size, format="csc")
             lam[idx] = spla.spsolve(mat, gs[idx])
         slack = a @ (a.T @ lam) - gs
         # PDAS update: keep constraints with λ > 0, add those the step violates
-        new_active = (lam > 0.0) | (slack < -1e-12)
+        new_active = (lam > 1e-14) | (slack < -1e-12)
         if np.array_equal(new_active, active):
             converged = (lam >= 0.0).all()
             break
         active = new_active
     if not converged:
-        # redundant contacts (jammed clusters) make A Aᵀ singular and PDAS cycle; the dual
-        # bound-constrained QP min ½|Aᵀλ|² − gᵀλ, λ ≥ 0 is still well posed for L-BFGS-B
+        # cycling: redundant contacts make the multipliers non-unique. The dual problem is
+        # still a convex bound-constrained QP; solve it with MPRGP (robust to degeneracy)
+        if nc > max_dual_size:
+            return -it  # too large for the dual solver: leave it to the sweeps and fallback
         at = a.T.tocsr()
-
-        def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-            cx = at @ x
-            return 0.5 * float(cx @ cx) - float(gs @ x), a @ cx - gs
-
-        res = optimize.minimize(
-            fun,
-            np.zeros(nc),
-            jac=True,
-            method="L-BFGS-B",
-            bounds=[(0.0, None)] * nc,
-            options={"maxiter": 5000, "gtol": 1e-11, "ftol": 1e-300, "maxcor": 20},
-        )
-        lam = res.x
-        it += int(res.nit)
+        lam, ok, n_it = _mprgp(lambda x: a @ (at @ x), gs, tol=1e-11, maxiter=20 * nc)
+        it += n_it
+        if not (ok and np.isfinite(lam).all()):
+            return -it
     c = (a.T @ lam) * d
     st += c.reshape(ng, 2)
     return it
+
+
+def _mprgp(
+    matvec, b: np.ndarray, *, tol: float, maxiter: int, gamma: float = 1.0
+) -> tuple[np.ndarray, bool, int]:
+    """Minimise ½xᵀAx − bᵀx subject to x ≥ 0 (A symmetric positive definite, via ``matvec``).
+
+    Dostál's MPRGP (modified proportioning with reduced gradient projections): conjugate
+    gradients on the free set, expansion steps along the projected free gradient when a CG step
+    would leave the feasible set, proportioning steps that release bound variables. Stops when
+    the projected gradient is below ``tol`` (max norm). Returns ``(x, converged, iterations)``.
+    """
+    n = b.size
+    x = np.zeros(n)
+    g = -b.copy()
+    # step length for the projections: 1.9/‖A‖, ‖A‖ estimated by a few power iterations
+    v = np.ones(n) / np.sqrt(max(n, 1))
+    norm_a = 1.0
+    for _ in range(20):
+        w = matvec(v)
+        norm_a = float(np.linalg.norm(w))
+        if norm_a == 0.0:
+            return x, True, 0
+        v = w / norm_a
+    abar = 1.9 / (1.1 * norm_a)
+
+    def split(x: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        free = x > 0.0
+        phi = np.where(free, g, 0.0)
+        beta = np.where(free, 0.0, np.minimum(g, 0.0))
+        return phi, beta
+
+    phi, beta = split(x, g)
+    p = phi.copy()
+    for it in range(1, maxiter + 1):
+        if np.abs(phi + beta).max(initial=0.0) <= tol:
+            return x, True, it - 1
+        phit = np.where(x > 0.0, np.minimum(x / abar, phi), 0.0)
+        if beta @ beta <= gamma**2 * (phit @ phi):
+            ap = matvec(p)
+            pap = float(p @ ap)
+            if pap <= 0.0:
+                return x, False, it
+            a_cg = float(g @ p) / pap
+            pos = p > 0.0
+            a_f = float((x[pos] / p[pos]).min()) if pos.any() else np.inf
+            if a_cg <= a_f:  # conjugate gradient step
+                x = x - a_cg * p
+                g = g - a_cg * ap
+                phi, beta = split(x, g)
+                p = phi - (float(phi @ ap) / pap) * p
+            else:  # expansion step: to the boundary, then a projected free-gradient step
+                x = np.maximum(x - a_f * p, 0.0)
+                g = g - a_f * ap
+                phi, _ = split(x, g)
+                x = np.maximum(x - abar * phi, 0.0)
+                g = matvec(x) - b
+                phi, beta = split(x, g)
+                p = phi.copy()
+        else:  # proportioning step: release variables whose bound gradient pulls inwards
+            ad = matvec(beta)
+            a_p = float(g @ beta) / float(beta @ ad)
+            x = x - a_p * beta
+            g = g - a_p * ad
+            phi, beta = split(x, g)
+            p = phi.copy()
+    return x, False, maxiter
 
 
 def remove_approach_velocity(
@@ -498,7 +596,9 @@ def remove_approach_velocity(
     normals: np.ndarray,
     *,
     diameter: float | None = None,
+    lx: float | None = None,
     y_bounds: tuple[float, float] | None = None,
+    frame_velocity: np.ndarray | None = None,
     wall_gap: float = 1e-6,
     pinned: np.ndarray | None = None,
     rtol: float = 1e-10,
@@ -512,7 +612,10 @@ def remove_approach_velocity(
     u = (v_i − v_j)·n < 0; the impulse removing u is split equally (equal masses; a ``pinned``
     grain takes none and keeps v = 0). Walls: when ``diameter`` and ``y_bounds = (y_out, y_in)``
     are given, grains whose centre (``positions``, m, after the step) is within ``wall_gap``·d of
-    y_out + d/2 lose any velocity component below 0, those near y_in − d/2 any component above 0.
+    y_out + d/2 lose any velocity component below the wall's, those near y_in − d/2 any component
+    above it; the walls move with ``frame_velocity`` (2,) m/s (the centre-of-mass velocity when
+    the lines travel with it; default at rest). ``lx`` is accepted for symmetry with
+    :func:`resolve_contacts` and unused (the normals already carry the periodic geometry).
 
     Several contacts of a grain interact, so the impulses are iterated (projected Jacobi with
     averaging, then the walls) until no contact approaches faster than ``rtol``·max|v|. If that
@@ -541,11 +644,14 @@ def remove_approach_velocity(
         low = np.flatnonzero(pos[:, 1] <= y_bounds[0] + 0.5 * d + gap)
         high = np.flatnonzero(pos[:, 1] >= y_bounds[1] - 0.5 * d - gap)
 
+    # the walls travel with the frame (the centre of mass): "into a wall" is relative to it
+    wall_vy = 0.0 if frame_velocity is None else float(np.asarray(frame_velocity)[1])
+
     def walls(u: np.ndarray) -> None:
         if low.size:
-            u[low, 1] = np.maximum(u[low, 1], 0.0)
+            u[low, 1] = np.maximum(u[low, 1], wall_vy)
         if high.size:
-            u[high, 1] = np.minimum(u[high, 1], 0.0)
+            u[high, 1] = np.minimum(u[high, 1], wall_vy)
 
     walls(vel)
     if pr.shape[0] == 0:

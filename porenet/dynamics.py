@@ -95,7 +95,8 @@ def relaxation_factor(a: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         phi = -np.expm1(-a) / a
     # Taylor series 1 − a/2 + a²/6 (error < a³/24 ≤ 4e-26 below the switch)
-    return np.where(small, 1.0 - a * (0.5 - a / 6.0), phi)
+    s = np.minimum(a, _SERIES_BELOW)
+    return np.where(small, 1.0 - s * (0.5 - s / 6.0), phi)
 
 
 def _check_rates(n: np.ndarray, drag_rate: float, size: int) -> np.ndarray:
@@ -124,9 +125,15 @@ def integrate_drag(
     dt = require_range("dt", float(dt), 0.0, None, unit="s")
     a = k * dt
     du = v_bar - v0
-    decay = np.exp(-a)[:, None]
-    v = v_bar - du * decay
-    dx = dt * (v_bar - du * relaxation_factor(a)[:, None])
+    # v0 + (v̄ − v0)(1 − e^{−a}): exact v0 at a = 0; v̄ − (v̄ − v0)e^{−a}: exact v̄ as a → ∞
+    v = np.where(
+        (a < 1.0)[:, None], v0 - du * np.expm1(-a)[:, None], v_bar - du * np.exp(-a)[:, None]
+    )
+    phi = relaxation_factor(a)
+    # Δx = Δt [φ v0 + (1 − φ) v̄]: exactly v0Δt when φ = 1; 1 − φ from its series when small
+    s = np.minimum(a, 1e-4)
+    omp = np.where(a < 1e-4, s * (0.5 - s * (1.0 / 6.0 - s / 24.0)), 1.0 - phi)
+    dx = dt * (phi[:, None] * v0 + omp[:, None] * v_bar)
     return dx, v
 
 
@@ -170,16 +177,20 @@ def adaptive_time_step(
     k = _check_rates(n, drag_rate, v0.shape[0])
     dt_max = require_range("dt_max", float(dt_max), 0.0, None, low_open=True, unit="s")
     max_disp = require_range("max_disp", float(max_disp), 0.0, None, low_open=True, unit="m")
-    s0 = np.hypot(v0[:, 0], v0[:, 1])
-    sb = np.hypot(v_bar[:, 0], v_bar[:, 1])
+    s0 = np.sqrt(np.einsum("ij,ij->i", v0, v0))
+    sb = np.sqrt(np.einsum("ij,ij->i", v_bar, v_bar))
     b_max, _ = _bound(dt_max, k, s0, sb)
     over = b_max > max_disp
     if not over.any():
         return dt_max
     k, s0, sb = k[over], s0[over], sb[over]
-    # bracket [lo, hi] with B(lo) ≤ max_disp < B(hi): B' lies between |v0| and |v̄|
+    # bracket [lo, hi] with B(lo) ≤ max_disp < B(hi): B' lies between min and max of |v0|, |v̄|
     lo = np.minimum(max_disp / np.maximum(s0, sb), dt_max)
-    hi = np.full_like(lo, dt_max)
+    with np.errstate(divide="ignore"):
+        hi = np.minimum(max_disp / np.minimum(s0, sb), dt_max)
+    # only grains whose root can be the smallest matter
+    cand = lo <= hi.min()
+    k, s0, sb, lo, hi = k[cand], s0[cand], sb[cand], lo[cand], hi[cand]
     # only grains that can hold the minimum matter: drop those whose lower end exceeds min(hi)
     t = lo.copy()
     for _ in range(100):
@@ -324,6 +335,50 @@ class SteadyStateMonitor:
             "snaps": [(s, a.copy()) for s, a in self._snaps],
         }
 
+    def state_array(self) -> np.ndarray:
+        """The whole state as one float64 array (for NPZ checkpoints; see load_state_array).
+
+        Layout: [window, tol, memory_limit, steps, measure, stride, N (−1 before the first
+        update), n_snapshots, snapshot steps…, S (N·2)…, snapshots (n_snapshots·N·2)…].
+        """
+        n = -1 if self._cum is None else self._cum.shape[0]
+        head = [self.window, self.tol, self.memory_limit, self.steps, self.measure, self.stride]
+        parts = [np.array([*head, n, len(self._snaps)], dtype=np.float64)]
+        parts.append(np.array([s for s, _ in self._snaps], dtype=np.float64))
+        if self._cum is not None:
+            parts.append(self._cum.ravel())
+            parts.extend(a.ravel() for _, a in self._snaps)
+        return np.concatenate(parts)
+
+    def load_state_array(self, arr: np.ndarray) -> None:
+        """Restore the state written by :meth:`state_array` (in place)."""
+        a = np.asarray(arr, dtype=np.float64).ravel()
+        try:
+            window, tol, memory_limit, steps, measure, stride, n, k = a[:8]
+            n, k = int(n), int(k)
+            snap_steps = a[8 : 8 + k].astype(np.int64)
+            off = 8 + k
+            if n >= 0:
+                cum = a[off : off + 2 * n].reshape(n, 2).copy()
+                off += 2 * n
+                snaps = [
+                    a[off + 2 * n * q : off + 2 * n * (q + 1)].reshape(n, 2).copy()
+                    for q in range(k)
+                ]
+                off += 2 * n * k
+            else:
+                cum, snaps = None, []
+            if off != a.size:
+                raise ValueError
+        except (ValueError, TypeError):
+            raise InputError(
+                f"steady-state monitor checkpoint is malformed ({a.size} values)"
+            ) from None
+        self.window, self.tol, self.memory_limit = int(window), float(tol), float(memory_limit)
+        self.steps, self.measure, self.stride = int(steps), float(measure), int(stride)
+        self._cum = cum
+        self._snaps = deque(zip((int(s) for s in snap_steps), snaps, strict=True))
+
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> SteadyStateMonitor:
         m = cls(state["window"], state["tol"], memory_limit=state["memory_limit"])
@@ -333,3 +388,23 @@ class SteadyStateMonitor:
         m._cum = None if state["cum"] is None else np.array(state["cum"], dtype=np.float64)
         m._snaps = deque((int(s), np.array(a, dtype=np.float64)) for s, a in state["snaps"])
         return m
+
+
+def centre_of_mass_shift(
+    positions: np.ndarray, y_centre: float, y_bounds: tuple[float, float], diameter: float
+) -> np.ndarray:
+    """Rigid shift (m, shape (2,)) that brings the centre of mass back to ``(·, y_centre)``.
+
+    The inlet and outlet lines travel with the centre of mass (DESIGN §3.8). After the contact
+    step the grains' mean displacement need not vanish (grains held by a line or by others
+    move less than the free ones), so the frame is re-centred by a rigid translation. x is
+    periodic: the x shift is exactly −⟨x⟩ drift, handled by the caller through this y-only
+    rule's companion (the x component returned here is 0). In y the shift is clipped so that
+    no grain crosses a line; a rigid translation never creates an overlap.
+    """
+    y = positions[:, 1]
+    want = y_centre - float(y.mean())
+    low = (y_bounds[0] + diameter / 2) - float(y.min())  # most negative shift allowed
+    high = (y_bounds[1] - diameter / 2) - float(y.max())  # most positive shift allowed
+    shift = min(max(want, min(low, 0.0)), max(high, 0.0))
+    return np.array([0.0, shift])

@@ -28,11 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from porenet.contacts import remove_approach_velocity, resolve_contacts
+from porenet.contacts import NeighbourList, remove_approach_velocity, resolve_contacts
 from porenet.curve import PermeabilityCurve
 from porenet.dynamics import (
     SteadyStateMonitor,
     adaptive_time_step,
+    centre_of_mass_shift,
     integrate_drag,
     mean_fluid_velocity,
 )
@@ -41,7 +42,7 @@ from porenet.flow import FlowSolution, PressureSolver, throat_conductance
 from porenet.lattice import regularized_random_network
 from porenet.params import SimulationConfig
 from porenet.throats import Throats, build_throats
-from porenet.triangulation import PeriodicTriangulation, repair, triangulate
+from porenet.triangulation import REPAIR_FALLBACK, PeriodicTriangulation, repair, triangulate
 
 #: names of the per-step time series, in the order of ``timeseries.csv``
 SERIES = ("step", "time", "dt", "kappa_over_kappa0", "mean_speed", "contacts", "measure", "flips")
@@ -90,7 +91,9 @@ class Simulation:
         self.state = state
         self.y_bounds = (0.0, self.ly)  # outlet (bottom) and inlet (top) lines, COM frame
         self.triangulation = (
-            triangulation if triangulation is not None else triangulate(state.positions, self.lx)
+            triangulation
+            if triangulation is not None
+            else triangulate(state.positions, self.lx, y_in=self.ly, y_out=0.0)
         )
         self.monitor = SteadyStateMonitor(
             config.run.steady_window, config.run.steady_tol * self.diameter
@@ -99,6 +102,9 @@ class Simulation:
         self._solver = self._new_solver()
         self.throats: Throats | None = None
         self.flow: FlowSolution | None = None
+        self.neighbours = NeighbourList(self.diameter, self.lx)
+        #: steps on which the flip repair fell back to a full triangulation
+        self.fallbacks = 0
         self.timings = {"triangulation": 0.0, "assembly": 0.0, "solve": 0.0, "dynamics": 0.0}
 
     def _new_solver(self) -> PressureSolver:
@@ -142,9 +148,15 @@ class Simulation:
             self._solver = self._new_solver()  # resume identity, see module docstring
         t0 = time.perf_counter()
         if cfg.dynamics.triangulation == "full":
-            self.triangulation, flips = triangulate(st.positions, self.lx), 0
+            self.triangulation = triangulate(st.positions, self.lx, y_in=self.ly, y_out=0.0)
+            flips = 0
         else:
-            self.triangulation, flips = repair(self.triangulation, st.positions)
+            self.triangulation, flips = repair(
+                self.triangulation, st.positions, y_in=self.ly, y_out=0.0
+            )
+            if flips == REPAIR_FALLBACK:
+                self.fallbacks += 1
+                flips = 0
         self.timings["triangulation"] += time.perf_counter() - t0
 
         flow = self.solve_flow()
@@ -166,7 +178,12 @@ class Simulation:
         dx, v = integrate_drag(st.velocities, v_bar, n, rate, dt)
         mean_dx = dx.mean(axis=0)
         contact = resolve_contacts(
-            st.positions, dx - mean_dx, self.diameter, self.lx, self.y_bounds
+            st.positions,
+            dx - mean_dx,
+            self.diameter,
+            self.lx,
+            self.y_bounds,
+            neighbours=self.neighbours,
         )
         v = remove_approach_velocity(
             v,
@@ -179,10 +196,15 @@ class Simulation:
             frame_velocity=v.mean(axis=0),
         )
         new = st.positions + contact.dx
+        # re-centre: grains held by contacts or lines moved less than the free ones
+        shift = centre_of_mass_shift(new, self.ly / 2, self.y_bounds, self.diameter)
+        shift[0] = -float(contact.dx[:, 0].mean())
+        new += shift
         new[:, 0] %= self.lx
-        measure = self.monitor.update(contact.dx)
+        frame_dx = contact.dx + shift
+        measure = self.monitor.update(frame_dx)
         st.positions, st.velocities = new, v
-        st.com_displacement = st.com_displacement + mean_dx
+        st.com_displacement = st.com_displacement + mean_dx + contact.dx.mean(axis=0)
         st.step += 1
         st.time += dt
         self.timings["dynamics"] += time.perf_counter() - t3
@@ -283,6 +305,3 @@ def darcy_speed_estimate(config: SimulationConfig, curve: PermeabilityCurve) -> 
 def stokes_time(config: SimulationConfig) -> float:
     """1/C = ρ d²/(18 μ) (s): the drag relaxation time of one grain per throat."""
     return 1.0 / config.drag_rate
-
-
-

@@ -80,31 +80,32 @@ def build_throats(
     ey = y[j] - y[i]
     width = np.sqrt(ex * ex + ey * ey)
 
-    tris = tri.triangles
-    bx = (x[tris].sum(axis=1) + lx * tri.shifts.sum(axis=1)) * (1.0 / 3.0)
-    by = y[tris].sum(axis=1) * (1.0 / 3.0)
+    tv = tri.triangles.T  # (3, T): contiguous rows after the gather
+    xv = x[tv]
+    sv = tri.shifts.T
+    bx = (xv[0] + xv[1] + xv[2] + lx * (sv[0] + sv[1] + sv[2])) * (1.0 / 3.0)
+    yv = y[tv]
+    by = (yv[0] + yv[1] + yv[2]) * (1.0 / 3.0)
 
     et = tri.edge_triangles
-    pores = et.copy()
     hull = tri.hull
-    t0 = et[:, 0]
-    t1 = et[:, 1]
-    interior = t1 >= 0
-    t1c = np.where(interior, t1, t0)
-    dx = bx[t1c] - bx[t0]
-    dx -= lx * np.rint(dx / lx)
-    dy = by[t1c] - by[t0]
     top = tri.hull_top
-    pores[hull, 1] = np.where(top, INLET, OUTLET)
+    t0 = et[:, 0]
+    t1 = et[:, 1].copy()
+    t1[hull] = t0[hull]
+    dx = bx[t1] - bx[t0]
+    dx -= lx * np.rint(dx * (1.0 / lx))
+    dy = by[t1] - by[t0]
     line = np.where(top, y_in, y_out)
-    dx[hull] = 0.0
     dy[hull] = line - by[t0[hull]]
-    length = np.sqrt(dx * dx + dy * dy)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        direction = np.column_stack([dx / length, dy / length])
-    direction[hull, 0] = 0.0
+    length = np.sqrt(dx * dx + dy * dy)  # > 0: the pores of an edge lie on opposite sides
+    direction = np.empty((dx.shape[0], 2))
+    direction[:, 0] = dx / length
+    direction[:, 1] = dy / length
     direction[hull, 1] = np.where(top, 1.0, -1.0)
     length[hull] = np.maximum(length[hull], MIN_HULL_LENGTH_FRACTION * width[hull])
+    pores = et.copy()
+    pores[hull, 1] = np.where(top, INLET, OUTLET)
     bary = np.column_stack([np.mod(bx, lx), by])
     return Throats(
         grains=edges,

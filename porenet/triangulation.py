@@ -40,7 +40,8 @@ Units: metres throughout.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 from scipy.spatial import Delaunay
@@ -53,6 +54,10 @@ TIE_BREAK_SHEAR = 1e-7
 INCIRCLE_RTOL = 1e-10
 #: value of the second return of :func:`repair` when it fell back to :func:`triangulate`
 REPAIR_FALLBACK = -1
+#: the incremental path is used only while every edge spans less than this fraction of lx in x
+MAX_EDGE_DX_FRACTION = 0.25
+
+_SPARSE = "the grain layer is too sparse to form a periodic strip of pores between the lines"
 
 
 @dataclass
@@ -67,6 +72,7 @@ class _IncState:
     m2l: np.ndarray  # (H,) twice the y of that hull edge's line, m
     s4: float  # (mean spacing)^4, m^4, scale of the in-circle determinant
     ref_x: np.ndarray  # (N,) x the shifts refer to, m
+    col_of_edge: np.ndarray  # (E,) column of each interior edge's quad / hull edge's k-quad
 
 
 @dataclass(frozen=True)
@@ -99,11 +105,14 @@ class PeriodicTriangulation:
     hull_top: np.ndarray | None = None
     hull_prev: np.ndarray | None = None
     hull_next: np.ndarray | None = None
-    _inc: _IncState | None = field(default=None, repr=False, compare=False)
+    #: cache of the incremental path; deliberately not a dataclass field, so that
+    #: ``dataclasses.fields`` (e.g. checkpoints) sees only plain arrays and floats. A
+    #: triangulation rebuilt from its fields gets it back lazily in :func:`repair`.
+    _inc: ClassVar[_IncState | None] = None
 
     @property
     def n_grains(self) -> int:
-        return 0 if self._inc is None else int(self._inc.ref_x.shape[0])
+        return int(self.triangles.max()) + 1 if self._inc is None else self._inc.ref_x.shape[0]
 
     @property
     def hull_edges(self) -> np.ndarray:
@@ -201,9 +210,7 @@ def _build_topology(
     return edges, edge_shift, edge_triangles, tri_edges
 
 
-def _build_quads(
-    tris: np.ndarray, tri_edges: np.ndarray, edge_triangles: np.ndarray
-) -> np.ndarray:
+def _build_quads(tris: np.ndarray, tri_edges: np.ndarray, edge_triangles: np.ndarray) -> np.ndarray:
     e = edge_triangles.shape[0]
     quad = np.full((e, 4), -1, dtype=np.int64)
     t = tris.shape[0]
@@ -239,12 +246,12 @@ def _hull_chains(
         start = {int(a[h]): h for h in sel}
         end = {int(b[h]): h for h in sel}
         if len(start) != sel.size or len(end) != sel.size:
-            raise RuntimeError("boundary chain is not a simple cycle")
+            raise InputError(_SPARSE + " (a boundary chain is not a simple cycle)")
         for h in sel:
             hn = start.get(int(b[h]))
             hp = end.get(int(a[h]))
             if hn is None or hp is None:
-                raise RuntimeError("boundary chain is not closed")
+                raise InputError(_SPARSE + " (a boundary chain is not closed)")
             nxt[h] = b[hn]
             prev[h] = a[hp]
     return top, prev, nxt
@@ -282,6 +289,9 @@ def _make_inc(
     xs = x[src[qidx]]
     off = np.ascontiguousarray(lx * np.rint((xs[:1] - xs[1:]) / lx))
     m2l = 2.0 * np.where(hull_top, y_in, y_out)
+    col = np.full(quad.shape[0], -1, dtype=np.int64)
+    col[interior] = np.arange(interior.shape[0])
+    col[hull] = interior.shape[0] + np.arange(h)
     return _IncState(
         qidx=qidx,
         off=off,
@@ -291,7 +301,58 @@ def _make_inc(
         m2l=m2l,
         s4=s4,
         ref_x=x.copy(),
+        col_of_edge=col,
     )
+
+
+def _patch_inc(
+    inc: _IncState, quad: np.ndarray, te: np.ndarray, x: np.ndarray, lx: float
+) -> tuple[_IncState, np.ndarray]:
+    """Copy of ``inc`` with the quads of the edges ``te`` refreshed; also their columns."""
+    cols = inc.col_of_edge[te]
+    qidx = inc.qidx.copy()
+    off = inc.off.copy()
+    inner = cols < inc.n_int
+    qidx[:, cols[inner]] = quad[te[inner]].T
+    qidx[3, cols[~inner]] = quad[te[~inner], 2]  # k of the hull edge's first test
+    n = x.shape[0]
+    v = qidx[:, cols]
+    src = np.where(v >= n, inc.msrc[np.maximum(v - n, 0)], v)
+    xs = x[src]
+    off[:, cols] = lx * np.rint((xs[:1] - xs[1:]) / lx)
+    return replace(inc, qidx=qidx, off=off, ref_x=x.copy()), cols
+
+
+def _certify_cols(px: np.ndarray, y: np.ndarray, inc: _IncState, cols: np.ndarray) -> bool:
+    """All the quads ``cols`` positive and passing the in-circle test."""
+    det, o0, o1 = _quad_tests(px, y, replace(inc, qidx=inc.qidx[:, cols], off=inc.off[:, cols]))
+    return bool(o0.min() > 0.0 and o1.min() > 0.0 and det.min() >= -INCIRCLE_RTOL * inc.s4)
+
+
+def _with_inc(
+    tri: PeriodicTriangulation, inc: _IncState | None, **changes
+) -> PeriodicTriangulation:
+    """``dataclasses.replace`` that also carries the (non-field) incremental cache."""
+    new = replace(tri, **changes) if changes else replace(tri)
+    object.__setattr__(new, "_inc", inc)
+    return new
+
+
+def _lazy_inc(tri: PeriodicTriangulation, x: np.ndarray) -> _IncState | None:
+    """Rebuild the cache of a triangulation restored from its fields (e.g. a checkpoint)."""
+    if tri.edge_quad is None or tri.hull is None or tri.hull_prev is None:
+        return None
+    if x.shape[0] <= int(tri.triangles.max()):
+        return None
+    edge_dx = x[tri.edges[:, 1]] + tri.edge_shift * tri.lx - x[tri.edges[:, 0]]
+    if edge_dx.size == 0 or np.abs(edge_dx).max() >= MAX_EDGE_DX_FRACTION * tri.lx:
+        return None
+    s4 = (tri.lx * (tri.y_in - tri.y_out) / x.shape[0]) ** 2
+    return _make_inc(
+        tri.lx, tri.y_in, tri.y_out, np.asarray(tri.edge_quad), np.asarray(tri.interior),
+        np.asarray(tri.hull), np.asarray(tri.hull_top, dtype=bool), np.asarray(tri.hull_prev),
+        np.asarray(tri.hull_next), x, s4,
+    )  # fmt: skip
 
 
 def _assemble(
@@ -311,11 +372,13 @@ def _assemble(
     top, prev, nxt = _hull_chains(quad, hull, _sheared_x(p), lx)
     s4 = (lx * (y_in - y_out) / n) ** 2
     x = p[:, 0]
+    # the incremental path works in minimum image relative to the first vertex of each quad;
+    # a quad spans at most two edges, so it needs every edge shorter than lx/4 in x
     edge_dx = x[edges[:, 1]] + edge_shift * lx - x[edges[:, 0]]
-    inc = None  # the incremental path needs pores narrower than lx/2 (minimum image)
-    if edge_dx.size and np.abs(edge_dx).max() < 0.25 * lx:
+    inc = None
+    if edge_dx.size and np.abs(edge_dx).max() < MAX_EDGE_DX_FRACTION * lx:
         inc = _make_inc(lx, y_in, y_out, quad, interior, hull, top, prev, nxt, x, s4)
-    return PeriodicTriangulation(
+    tri = PeriodicTriangulation(
         lx=float(lx),
         triangles=tris,
         shifts=shifts,
@@ -331,8 +394,8 @@ def _assemble(
         hull_top=top,
         hull_prev=prev,
         hull_next=nxt,
-        _inc=inc,
     )
+    return _with_inc(tri, inc)
 
 
 # --------------------------------------------------------------------------------------------
@@ -488,19 +551,20 @@ def _quad_tests(
     return det, o0, o1
 
 
-def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: np.ndarray) -> float:
-    """In-circle determinant of one interior quad (same sign convention as _quad_tests)."""
-    a, b, c, d = int(q[0]), int(q[1]), int(q[2]), int(q[3])
-    x0, y0 = px[a], y[a]
+def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: list) -> float:
+    """In-circle determinant of one interior quad (same sign convention as _quad_tests).
 
-    def rel(v: int) -> tuple[float, float]:
-        ddx = px[v] - x0
-        ddx -= lx * round(ddx / lx)
-        return ddx, y[v] - y0
-
-    bx, by = rel(b)
-    cx, cy = rel(c)
-    dx, dy = rel(d)
+    Scalars are read with ``ndarray.item`` (Python floats: much faster than numpy scalars).
+    """
+    a, b, c, d = q
+    x0, y0 = px.item(a), y.item(a)
+    bx = px.item(b) - x0
+    bx -= lx * round(bx / lx)
+    cx = px.item(c) - x0
+    cx -= lx * round(cx / lx)
+    dx = px.item(d) - x0
+    dx -= lx * round(dx / lx)
+    by, cy, dy = y.item(b) - y0, y.item(c) - y0, y.item(d) - y0
     o0 = bx * cy - by * cx
     o1 = dx * by - dy * bx
     e2 = cx * dy - cy * dx
@@ -510,9 +574,7 @@ def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: np.ndarray) -> fl
 _EMPTY = np.zeros(0, dtype=np.int64)
 
 
-def _certify(
-    px: np.ndarray, y: np.ndarray, inc: _IncState
-) -> tuple[bool, np.ndarray, np.ndarray]:
+def _certify(px: np.ndarray, y: np.ndarray, inc: _IncState) -> tuple[bool, np.ndarray, np.ndarray]:
     """(boundary valid and unchanged, failing in-circle quads, inverted interior quads).
 
     Quad indices refer to the interior edges (``tri.interior``).
@@ -520,22 +582,22 @@ def _certify(
     det, o0, o1 = _quad_tests(px, y, inc)
     ni, m = inc.n_int, inc.n_int + inc.n_hull
     tol = -INCIRCLE_RTOL * inc.s4
-    if inc.n_hull and (
-        o0[ni:m].min() <= 0.0 or o1[ni:m].min() <= 0.0 or det[ni:].min() < tol
-    ):
+    if inc.n_hull and (o0[ni:m].min() <= 0.0 or o1[ni:m].min() <= 0.0 or det[ni:].min() < tol):
         return False, _EMPTY, _EMPTY
-    o = np.minimum(o0[:ni], o1[:ni])
-    if o.min() <= 0.0:
-        return True, np.flatnonzero(det[:ni] < tol), np.flatnonzero(o <= 0.0)
-    return True, np.flatnonzero(det[:ni] < tol), _EMPTY
+    di = det[:ni]
+    bad = np.flatnonzero(di < tol) if di.min() < tol else _EMPTY
+    if o0[:ni].min() <= 0.0 or o1[:ni].min() <= 0.0:
+        return True, bad, np.flatnonzero((o0[:ni] <= 0.0) | (o1[:ni] <= 0.0))
+    return True, bad, _EMPTY
 
 
 def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int) -> float:
-    bx = px[b] - px[a]
+    xa, ya = px.item(a), y.item(a)
+    bx = px.item(b) - xa
     bx -= lx * round(bx / lx)
-    cx = px[c] - px[a]
+    cx = px.item(c) - xa
     cx -= lx * round(cx / lx)
-    return bx * (y[c] - y[a]) - (y[b] - y[a]) * cx
+    return bx * (y.item(c) - ya) - (y.item(b) - ya) * cx
 
 
 class _Flipper:
@@ -548,18 +610,20 @@ class _Flipper:
         self.edge_tri = tri.edge_triangles.copy()
         self.quad = tri.edge_quad.copy()
         self.count = 0
+        self.touched_edges: set[int] = set()
+        self.touched_tris: set[int] = set()
 
     def flip(self, e: int) -> tuple[int, int, int, int]:
         """Flip interior edge e; return the four edges around the new quad."""
         tris, tri_edges, edge_tri, quad = self.tris, self.tri_edges, self.edge_tri, self.quad
         t0, t1 = int(edge_tri[e, 0]), int(edge_tri[e, 1])
-        a, b, c, d = (int(v) for v in quad[e])
-        kc = int(np.flatnonzero(tris[t0] == c)[0])
-        kd = int(np.flatnonzero(tris[t1] == d)[0])
-        e_bc = int(tri_edges[t0, (kc + 1) % 3])
-        e_ca = int(tri_edges[t0, (kc + 2) % 3])
-        e_ad = int(tri_edges[t1, (kd + 1) % 3])
-        e_db = int(tri_edges[t1, (kd + 2) % 3])
+        a, b, c, d = quad[e].tolist()
+        kc = tris[t0].tolist().index(c)
+        kd = tris[t1].tolist().index(d)
+        te0 = tri_edges[t0].tolist()
+        te1 = tri_edges[t1].tolist()
+        e_bc, e_ca = te0[(kc + 1) % 3], te0[(kc + 2) % 3]
+        e_ad, e_db = te1[(kd + 1) % 3], te1[(kd + 2) % 3]
         # quad a, d, b, c (counter-clockwise): new t0 = (a, d, c), new t1 = (d, b, c)
         tris[t0] = (a, d, c)
         tri_edges[t0] = (e, e_ca, e_ad)
@@ -591,45 +655,68 @@ class _Flipper:
         else:
             quad[e_db, 3] = c
         self.count += 1
+        self.touched_edges.update((e, e_ad, e_bc, e_ca, e_db))
+        self.touched_tris.update((t0, t1))
         return e_ad, e_bc, e_ca, e_db
 
 
-def repair(tri: PeriodicTriangulation, positions: np.ndarray) -> tuple[PeriodicTriangulation, int]:
+def repair(
+    tri: PeriodicTriangulation,
+    positions: np.ndarray,
+    y_in: float | None = None,
+    y_out: float | None = None,
+) -> tuple[PeriodicTriangulation, int]:
     """Restore the Delaunay property of ``tri`` after the grains moved to ``positions`` (m).
 
-    Keeps the topology of ``tri`` and flips (Lawson) the interior edges whose in-circle test
-    fails, updating the arrays locally. Falls back to :func:`triangulate` (same lines) when a
-    triangle is inverted, a grain left the strip between the lines, a boundary chain changed
-    (a hull edge no longer passes its test against the mirror images, see the module
-    docstring), or the flips did not end in a valid Delaunay triangulation.
+    Keeps the topology of ``tri``: first an inverted pore whose vertex crossed an edge is
+    untangled by flipping that edge, then the interior edges failing the in-circle test are
+    flipped (Lawson), updating the arrays locally, and every changed quad is re-tested. Falls
+    back to :func:`triangulate` (same lines) when a pore stays inverted, a boundary pore
+    inverts, a grain reaches a line, a boundary chain changed (a hull edge fails its test
+    against the mirror images, see the module docstring), an edge spans lx/4 or more in x
+    (minimum-image limit, e.g. nx ≲ 5), or the flips do not end in a valid Delaunay
+    triangulation. Every fallback result is the exact reference triangulation.
 
     Returns ``(tri, n)``: ``n >= 0`` flips were performed, or ``n == REPAIR_FALLBACK`` (−1)
-    when the full triangulation was used. When nothing needs flipping the cost is one
-    vectorised in-circle/orientation test over the interior and hull edges.
+    when the full triangulation was used (count these to report fallbacks). When nothing
+    needs flipping the cost is one vectorised in-circle/orientation test over the interior
+    and hull edges (no Python loop).
 
-    Assumes every pore is narrower than lx/2 (minimum image); :func:`triangulate` checks it.
+    ``y_in`` / ``y_out`` (m) move the inlet / outlet lines (default: keep ``tri``'s).
     """
     p = np.asarray(positions, dtype=np.float64)
-    inc = tri._inc
+    if (y_in is not None and y_in != tri.y_in) or (y_out is not None and y_out != tri.y_out):
+        yi = tri.y_in if y_in is None else float(y_in)
+        yo = tri.y_out if y_out is None else float(y_out)
+        inc0 = tri._inc
+        if inc0 is not None:
+            inc0 = replace(inc0, m2l=2.0 * np.where(tri.hull_top, yi, yo))
+        tri = _with_inc(tri, inc0, y_in=yi, y_out=yo)
     lx = tri.lx
-    if inc is None or p.shape != (inc.ref_x.shape[0], 2):
-        if inc is not None:
-            raise InputError(
-                f"positions have shape {p.shape}, the triangulation has "
-                f"{inc.ref_x.shape[0]} grains"
-            )
-        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise InputError(f"positions must have shape (N, 2), got {p.shape}")
+    inc = tri._inc
+    if inc is not None and p.shape[0] != inc.ref_x.shape[0]:
+        raise InputError(
+            f"positions have shape {p.shape}, the triangulation has {inc.ref_x.shape[0]} grains"
+        )
     x = p[:, 0]
     y = p[:, 1]
     if y.max() >= tri.y_in or y.min() <= tri.y_out:
         return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
     px = x + TIE_BREAK_SHEAR * y
-    wrapped = bool(np.abs(x - inc.ref_x).max() > 0.5 * lx)
-    if wrapped:
-        inc = _make_inc(
-            lx, tri.y_in, tri.y_out, tri.edge_quad, tri.interior, tri.hull, tri.hull_top,
-            tri.hull_prev, tri.hull_next, x, inc.s4,
-        )  # fmt: skip
+    if inc is None:
+        inc = _lazy_inc(tri, x)
+        if inc is None:
+            return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+        wrapped = True  # the reference x is unknown: recompute the shifts by minimum image
+    else:
+        wrapped = bool(np.abs(x - inc.ref_x).max() > 0.5 * lx)
+        if wrapped:
+            inc = _make_inc(
+                lx, tri.y_in, tri.y_out, tri.edge_quad, tri.interior, tri.hull, tri.hull_top,
+                tri.hull_prev, tri.hull_next, x, inc.s4,
+            )  # fmt: skip
     ok, bad_q, inv_q = _certify(px, y, inc)
     if not ok:
         return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
@@ -637,20 +724,21 @@ def repair(tri: PeriodicTriangulation, positions: np.ndarray) -> tuple[PeriodicT
         if wrapped:
             shifts = _min_image_shifts(x, lx, tri.triangles)
             tris, shifts, tri_edges = _canonical_rotation(tri.triangles, shifts, tri.tri_edges)
-            new = replace(
+            new = _with_inc(
                 tri,
+                inc,
                 triangles=tris,
                 shifts=shifts,
                 tri_edges=tri_edges,
                 edge_shift=_edge_shift_from(x, lx, tri.edges),
-                _inc=inc,
             )
             return new, 0
-        return replace(tri, _inc=replace(inc, ref_x=x.copy())), 0
+        return _with_inc(tri, replace(inc, ref_x=x.copy())), 0
 
     # ---- rare path: flips on copies of the arrays, updated locally
     fl = _Flipper(tri)
     tol = -INCIRCLE_RTOL * inc.s4
+    pxl, yl = px, y
     max_flips = 10 * fl.edges.shape[0] + 100
     # 1. untangle: an inverted pore whose vertex crossed an edge into the neighbouring pore is
     #    fixed by flipping that edge (both new pores positive)
@@ -659,11 +747,11 @@ def repair(tri: PeriodicTriangulation, positions: np.ndarray) -> tuple[PeriodicT
         e = queue.pop()
         if fl.edge_tri[e, 1] < 0:
             continue
-        a, b, c, d = (int(v) for v in fl.quad[e])
-        bad_now = _orient_one(px, y, lx, a, b, c) <= 0 or _orient_one(px, y, lx, b, a, d) <= 0
+        a, b, c, d = fl.quad[e].tolist()
+        bad_now = _orient_one(pxl, yl, lx, a, b, c) <= 0 or _orient_one(pxl, yl, lx, b, a, d) <= 0
         if not bad_now:
             continue
-        if _orient_one(px, y, lx, a, d, c) > 0 and _orient_one(px, y, lx, d, b, c) > 0:
+        if _orient_one(pxl, yl, lx, a, d, c) > 0 and _orient_one(pxl, yl, lx, d, b, c) > 0:
             queue.extend(fl.flip(e))
             if fl.count > max_flips:
                 return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
@@ -679,31 +767,46 @@ def repair(tri: PeriodicTriangulation, positions: np.ndarray) -> tuple[PeriodicT
     stack = [int(e) for e in tri.interior[bad_q]]
     while stack:
         e = stack.pop()
-        if fl.edge_tri[e, 1] < 0 or _incircle_one(px, y, lx, fl.quad[e]) >= tol:
+        if fl.edge_tri[e, 1] < 0 or _incircle_one(pxl, yl, lx, fl.quad[e].tolist()) >= tol:
             continue
         stack.extend(fl.flip(e))
         if fl.count > max_flips:
             return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
 
-    inc = _make_inc(
-        lx, tri.y_in, tri.y_out, fl.quad, tri.interior, tri.hull, tri.hull_top,
-        tri.hull_prev, tri.hull_next, x, inc.s4,
-    )  # fmt: skip
-    ok, bad_q, inv_q = _certify(px, y, inc)
-    if not ok or bad_q.size or inv_q.size:
+    # 3. re-test only the quads that changed (the others passed above, same positions)
+    te = np.fromiter(fl.touched_edges, dtype=np.int64)
+    tt = np.fromiter(fl.touched_tris, dtype=np.int64)
+    inc, cols = _patch_inc(inc, fl.quad, te, x, lx)
+    if cols.size and not _certify_cols(px, y, inc, cols):
         return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
-    shifts = _min_image_shifts(x, lx, fl.tris)
-    tris, shifts, tri_edges = _canonical_rotation(fl.tris, shifts, fl.tri_edges)
-    new = replace(
+    ee = fl.edges[te]
+    new_dx = x[ee[:, 1]] - x[ee[:, 0]]
+    new_dx -= lx * np.rint(new_dx / lx)
+    if te.size and np.abs(new_dx).max() >= MAX_EDGE_DX_FRACTION * lx:
+        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+    tris, tri_edges = fl.tris, fl.tri_edges
+    if wrapped:
+        shifts = _min_image_shifts(x, lx, tris)
+        tris, shifts, tri_edges = _canonical_rotation(tris, shifts, tri_edges)
+        edge_shift = _edge_shift_from(x, lx, fl.edges)
+    else:
+        shifts = tri.shifts.copy()
+        sub_t, sub_s, sub_e = _canonical_rotation(
+            tris[tt], _min_image_shifts(x, lx, tris[tt]), tri_edges[tt]
+        )
+        tris[tt], shifts[tt], tri_edges[tt] = sub_t, sub_s, sub_e
+        edge_shift = tri.edge_shift.copy()
+        edge_shift[te] = _edge_shift_from(x, lx, fl.edges[te])
+    new = _with_inc(
         tri,
+        inc,
         triangles=tris,
         shifts=shifts,
         tri_edges=tri_edges,
         edges=fl.edges,
-        edge_shift=_edge_shift_from(x, lx, fl.edges),
+        edge_shift=edge_shift,
         edge_triangles=fl.edge_tri,
         edge_quad=fl.quad,
-        _inc=inc,
     )
     return new, fl.count
 
@@ -721,6 +824,7 @@ def topology_key(tri: PeriodicTriangulation) -> frozenset:
 
 __all__ = [
     "INCIRCLE_RTOL",
+    "MAX_EDGE_DX_FRACTION",
     "REPAIR_FALLBACK",
     "TIE_BREAK_SHEAR",
     "PeriodicTriangulation",

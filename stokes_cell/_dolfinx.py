@@ -148,7 +148,9 @@ def dirichletbc(value, dofs, V=None):
 def assemble_matrix(a, bcs=()):
     """Assembled PETSc matrix of one compiled bilinear form (unit diagonal on BC rows of
     square blocks, zero rows/columns of off-diagonal blocks)."""
-    return dolfinx.fem.petsc.assemble_matrix(a, bcs=list(bcs))
+    A = dolfinx.fem.petsc.assemble_matrix(a, bcs=list(bcs))
+    A.assemble()  # 0.5 returns the matrix not finalised
+    return A
 
 
 def assemble_vector(L):

@@ -215,11 +215,38 @@ def build_problem(
     )
 
 
+def drop_zeros(A):
+    """Copy of an assembled AIJ matrix without its stored exact zeros (diagonal kept).
+
+    dolfinx allocates full 3x3 blocks for a blocked vector space, but the gradient form
+    mu (grad u, grad v) does not couple velocity components: two thirds of the stored entries
+    are exact zeros. Dropping them changes no value of the operator and makes its product and
+    the AMG hierarchy about three times cheaper.
+    """
+    PETSc = dx.PETSc
+    indptr, indices, data = A.getValuesCSR()
+    r0, r1 = A.getOwnershipRange()
+    rows = np.repeat(np.arange(r0, r1, dtype=indices.dtype), np.diff(indptr))
+    keep = (data != 0.0) | (indices == rows)
+    csum = np.concatenate([[0], np.cumsum(keep, dtype=np.int64)])
+    new_ptr = csum[indptr].astype(indptr.dtype)
+    B = PETSc.Mat().createAIJ(
+        size=A.getSizes(),
+        bsize=A.getBlockSize(),
+        csr=(new_ptr, indices[keep], data[keep]),
+        comm=A.getComm(),
+    )
+    B.assemble()
+    return B
+
+
 def assemble_operator(pb: StokesProblem):
     """Block operator ``[[A, B^T], [B, 0]]`` as a PETSc MatNest and the block-diagonal
     preconditioner matrix ``[[A, 0], [0, M_p / mu]]`` (sharing the block A)."""
     PETSc = dx.PETSc
-    A00 = dx.assemble_matrix(pb.a[0][0], pb.bcs_u)
+    A00_full = dx.assemble_matrix(pb.a[0][0], pb.bcs_u)
+    A00 = drop_zeros(A00_full)
+    A00_full.destroy()
     A01 = dx.assemble_matrix(pb.a[0][1], pb.bcs_u)
     A10 = dx.assemble_matrix(pb.a[1][0], pb.bcs_u)
     Mp = dx.assemble_matrix(pb.a_p11, [])

@@ -173,7 +173,7 @@ class BlockSolver:
                 {
                     "fieldsplit_u_pc_type": "gamg",
                     "fieldsplit_u_pc_gamg_type": "agg",
-                    "fieldsplit_u_pc_gamg_threshold": 0.02,
+                    "fieldsplit_u_pc_gamg_threshold": 0.0,
                     "fieldsplit_u_mg_levels_ksp_type": "chebyshev",
                     "fieldsplit_u_mg_levels_pc_type": "jacobi",
                     "fieldsplit_u_mg_levels_ksp_max_it": 2,

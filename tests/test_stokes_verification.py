@@ -167,3 +167,24 @@ def test_parameters_validated():
     with pytest.raises(InputError, match="solid_fraction"):
         ArrayParams(solid_fraction=0.6).validate()
     assert np.isfinite(hasimoto_K(0.01))
+
+
+def test_p3_p2_available():
+    """P3/P2 Taylor–Hood (for checks) reproduces the empty channel as well."""
+    r = solve_cell(CellParams(w_over_d=1.2, sphere=False), MeshParams(h=0.8, degree=3), DIRECT)
+    assert abs(r.kappa_over_d2 * 3.0 - 1.0) < 1e-8
+
+
+@pytest.mark.slow
+def test_default_mesh_within_one_percent():
+    """Mesh study at w/d = 1.5: the default h is within 1 % of the Richardson limit."""
+    from stokes_cell.geometry import DEFAULT_H
+
+    r = math.sqrt(2.0)
+    hs = [DEFAULT_H, DEFAULT_H / r, DEFAULT_H / r**2]
+    k = [solve_cell(CellParams(), MeshParams(h=h), SolverParams()).kappa_over_d2 for h in hs]
+    p = math.log((k[0] - k[1]) / (k[1] - k[2])) / math.log(r)
+    k_inf = k[2] - (k[1] - k[2]) / (r**p - 1.0)
+    print("kappa/d2", k, "order", p, "limit", k_inf)
+    assert 1.0 < p < 3.0
+    assert abs(k[0] / k_inf - 1.0) < 0.01

@@ -109,5 +109,7 @@ def test_perfect_lattice_throats():
     # or l0/3·sqrt(2) for the diagonal throats; hull throats l0/2 + l0/3 from the line
     inner = ~th.boundary
     lengths = np.unique(np.round(th.length[inner] / l0, 9))
-    assert np.allclose(sorted(lengths), sorted({round(np.sqrt(2) / 3, 9), round(np.sqrt(5) / 3, 9)}))
+    assert np.allclose(
+        sorted(lengths), sorted({round(np.sqrt(2) / 3, 9), round(np.sqrt(5) / 3, 9)})
+    )
     assert np.allclose(th.length[th.boundary] / l0, 5.0 / 6.0)

@@ -219,6 +219,10 @@ def test_repair_follows_x_wrapping():
                           ref.edge_shift[np.lexsort(ref.edges.T)])  # fmt: skip
 
 
+def edge_key(tri: PeriodicTriangulation) -> set:
+    return set(map(tuple, np.column_stack([tri.edges, tri.edge_shift]).tolist()))
+
+
 def random_run(seed: int, steps: int, amplitude: float, nx: int = 10) -> tuple[int, int]:
     """Random small displacements; repair must equal triangulate at every step."""
     pos, lx, ly = rrn(nx, nx, seed=seed)
@@ -235,6 +239,7 @@ def random_run(seed: int, steps: int, amplitude: float, nx: int = 10) -> tuple[i
         tri, n = repair(tri, pos)
         ref = triangulate(pos, lx, ly, 0.0)
         assert topology_key(tri) == topology_key(ref)
+        assert edge_key(tri) == edge_key(ref)
         if n == REPAIR_FALLBACK:
             fallbacks += 1
         else:
@@ -258,3 +263,46 @@ def test_repair_with_large_steps_falls_back_and_stays_correct():
 @given(seed=st.integers(0, 10_000))
 def test_repair_equals_full_random_seeds(seed):
     random_run(seed=seed, steps=60, amplitude=0.02, nx=8)
+
+
+def test_repair_with_moved_lines_and_tiny_systems():
+    pos, lx, ly = rrn(8, 8, seed=9)
+    tri = triangulate(pos, lx, ly, 0.0)
+    tri2, n = repair(tri, pos, y_in=ly + 0.2 * lx / 8, y_out=-0.1 * lx / 8)
+    ref = triangulate(pos, lx, ly + 0.2 * lx / 8, -0.1 * lx / 8)
+    assert topology_key(tri2) == topology_key(ref) and tri2.y_in == ref.y_in
+    # nx = 3: edges span more than lx/4, repair always uses the full path
+    pos, lx, ly = rrn(3, 4, seed=1)
+    tri = triangulate(pos, lx, ly, 0.0)
+    check_invariants(tri, pos)
+    tri2, n = repair(tri, pos)
+    assert n == REPAIR_FALLBACK and topology_key(tri2) == topology_key(tri)
+
+
+def test_too_sparse_layer_is_an_input_error():
+    pos, lx, ly = rrn(3, 3, seed=4, porosity=0.99)  # boundary chains that do not close
+    with pytest.raises(InputError, match="sparse"):
+        triangulate(pos, lx, ly, 0.0)
+
+
+def test_rebuilt_from_fields_repairs_like_the_original(tmp_path):
+    """A triangulation saved field by field (as checkpoints do) repairs identically."""
+    import dataclasses
+
+    pos, lx, ly = rrn(10, 10, seed=8)
+    tri = triangulate(pos, lx, ly, 0.0)
+    names = [f.name for f in dataclasses.fields(tri)]
+    assert all(not n.startswith("_") for n in names)
+    np.savez(tmp_path / "tri.npz", **{n: np.asarray(getattr(tri, n)) for n in names})
+    data = np.load(tmp_path / "tri.npz")
+    back = PeriodicTriangulation(
+        **{n: (float(data[n]) if data[n].ndim == 0 else data[n].copy()) for n in names}
+    )
+    rng = np.random.default_rng(3)
+    moved = pos + rng.normal(0.0, 0.01 * lx / 10, pos.shape)
+    moved[:, 0] = np.mod(moved[:, 0], lx)
+    a, na = repair(tri, moved)
+    b, nb = repair(back, moved)
+    assert na == nb >= 0
+    assert topology_key(a) == topology_key(b) == topology_key(triangulate(moved, lx, ly, 0.0))
+    assert edge_key(a) == edge_key(b)

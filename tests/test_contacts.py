@@ -1,0 +1,259 @@
+"""Frictionless hard-disk contacts: no overlap, no wall crossing, free sliding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from porenet.contacts import (
+    NeighbourList,
+    candidate_pairs,
+    overlaps,
+    remove_approach_velocity,
+    resolve_contacts,
+)
+from porenet.dynamics import integrate_drag, to_centre_of_mass_frame
+from porenet.errors import InputError
+
+D = 30e-6
+TOL = 1e-9
+
+
+def _rsa(rng, n, lx, ly, d=D, tries=20000):
+    """Random sequential addition of n disks, periodic in x, inside walls in y."""
+    pts = []
+    for _ in range(tries):
+        if len(pts) == n:
+            break
+        p = np.array([rng.uniform(0, lx), rng.uniform(d / 2, ly - d / 2)])
+        if pts:
+            q = np.array(pts)
+            dxs = q[:, 0] - p[0]
+            dxs -= lx * np.round(dxs / lx)
+            if (dxs**2 + (q[:, 1] - p[1]) ** 2).min() < d * d:
+                continue
+        pts.append(p)
+    return np.array(pts)
+
+
+def _hex(nx, ny, gap, d=D):
+    """Hexagonal lattice with nearest-neighbour distance d(1+gap), rows touching both walls."""
+    s = d * (1 + gap)
+    h = s * np.sqrt(3) / 2
+    pts = [((i + 0.5 * (j % 2)) * s, d / 2 + j * h) for j in range(ny) for i in range(nx)]
+    pos = np.array(pts)
+    lx = nx * s
+    ly = d + (ny - 1) * h
+    return pos, lx, ly
+
+
+@st.composite
+def configurations(draw):
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    kind = draw(st.sampled_from(["rsa", "hex", "square", "boundary"]))
+    if kind == "rsa":
+        n = draw(st.integers(2, 60))
+        lx = draw(st.floats(8.0, 14.0)) * D
+        ly = draw(st.floats(3.0, 10.0)) * D
+        pos = _rsa(rng, n, lx, ly)
+    elif kind == "hex":
+        nx, ny = draw(st.integers(6, 10)), draw(st.integers(2, 7))
+        gap = draw(st.sampled_from([0.0, 1e-12, 1e-6, 0.01, 0.1]))
+        pos, lx, ly = _hex(nx, ny, gap)
+    elif kind == "square":
+        nx, ny = draw(st.integers(6, 10)), draw(st.integers(2, 7))
+        s = D * (1 + draw(st.sampled_from([0.0, 1e-9, 0.02, 0.3])))
+        xx, yy = np.meshgrid((np.arange(nx) + 0.5) * s, D / 2 + np.arange(ny) * s)
+        pos = np.column_stack((xx.ravel(), yy.ravel()))
+        lx, ly = nx * s, D + (ny - 1) * s
+    else:  # pairs touching across the periodic boundary
+        lx, ly = 6.0 * D, 4.0 * D
+        y = rng.uniform(D / 2, ly - D / 2 - 1.01 * D)
+        pos = np.array([[0.3 * D, y], [lx - 0.7 * D, y], [2.5 * D, y + D], [lx - 1e-15, y + D]])
+        pos[:, 0] %= lx
+    amp = draw(st.sampled_from([0.0, 0.01, 0.1, 0.3, 0.5]))
+    mode = draw(st.sampled_from(["random", "down", "converge"]))
+    dx = rng.normal(size=pos.shape) * amp * D / 2
+    if mode == "down":
+        dx[:, 1] = -np.abs(dx[:, 1]) - amp * D / 2
+    elif mode == "converge":  # everything pushed towards the middle of the box
+        dx += amp * D * 0.5 * np.sign(np.array([lx / 2, ly / 2]) - pos)
+    norms = np.sqrt((dx**2).sum(axis=1))
+    dx *= np.minimum(1.0, 0.5 * D / np.maximum(norms, 1e-300))[:, None]
+    return pos, dx, lx, (0.0, ly)
+
+
+def _check_admissible(pos, dx, lx, y_bounds):
+    end = pos + dx
+    assert overlaps(end, D, lx) <= TOL * D
+    ylo, yhi = y_bounds[0] + D / 2, y_bounds[1] - D / 2
+    slack = 1e-12 * D
+    assert end[:, 1].min() >= ylo - slack and end[:, 1].max() <= yhi + slack
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(configurations())
+def test_never_overlap_never_cross_a_wall(case):
+    pos, dx, lx, yb = case
+    assert overlaps(pos, D, lx) <= TOL * D  # the generator's start is admissible
+    res = resolve_contacts(pos, dx, D, lx, yb)
+    _check_admissible(pos, res.dx, lx, yb)
+    assert res.max_overlap <= TOL
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(configurations())
+def test_fallback_alone_is_safe(case):
+    """With no projection sweeps at all the scale-back fallback must still give admissibility."""
+    pos, dx, lx, yb = case
+    res = resolve_contacts(pos, dx, D, lx, yb, max_iterations=0)
+    _check_admissible(pos, res.dx, lx, yb)
+    assert np.all(np.sqrt((res.dx**2).sum(1)) <= np.sqrt((dx**2).sum(1)) * (1 + 1e-12) + 1e-12 * D)
+
+
+def test_no_contact_leaves_dx_unchanged_bit_for_bit():
+    rng = np.random.default_rng(0)
+    pos, lx, ly = _hex(10, 8, 0.2)
+    dx = rng.normal(size=pos.shape) * 0.01 * D
+    dx[pos[:, 1] < 0.6 * D, 1] = np.abs(dx[pos[:, 1] < 0.6 * D, 1])  # away from the walls
+    dx[pos[:, 1] > ly - 0.6 * D, 1] = -np.abs(dx[pos[:, 1] > ly - 0.6 * D, 1])
+    res = resolve_contacts(pos, dx, D, lx, (0.0, ly))
+    assert np.array_equal(res.dx, dx)
+    assert res.n_iterations == 0 and res.converged and len(res.pairs) == 0
+
+
+def test_grain_driven_obliquely_into_pinned_grain_slides_along_it():
+    lx = 20 * D
+    fixed = np.array([5 * D, 3 * D])
+    theta = np.deg2rad(60.0)
+    normal = np.array([np.cos(theta), np.sin(theta)])  # from the fixed grain to the mover
+    tangent = np.array([-normal[1], normal[0]])
+    pos = np.array([fixed, fixed + D * normal])
+    step = 0.02 * D * tangent - 0.03 * D * normal
+    dx = np.array([[0.0, 0.0], step])
+    res = resolve_contacts(pos, dx, D, lx, (0.0, 10 * D), pinned=np.array([True, False]))
+    assert np.array_equal(res.dx[0], [0.0, 0.0])
+    q = pos[1] + step
+    expect = fixed + D * (q - fixed) / np.linalg.norm(q - fixed)  # radial projection
+    np.testing.assert_allclose(pos[1] + res.dx[1], expect, rtol=0, atol=2e-9 * D)
+    # tangential motion kept (up to the radial projection), normal motion removed
+    assert res.dx[1] @ tangent == pytest.approx(step @ tangent, rel=0.05)
+    assert abs(res.dx[1] @ normal) < 1e-3 * D
+    assert res.pairs.tolist() == [[0, 1]]
+
+
+def test_equal_mass_grain_slides_over_a_line_resting_on_the_wall():
+    """A tight periodic line of grains on the outlet wall; a grain on top is driven obliquely."""
+    m = 12
+    lx = m * D
+    line = np.column_stack(((np.arange(m) + 0.5) * D, np.full(m, D / 2)))
+    top = line[3] + [0.0, D]
+    pos = np.vstack((line, top))
+    step = np.array([0.04 * D, -0.04 * D])
+    dx = np.zeros_like(pos)
+    dx[-1] = step
+    res = resolve_contacts(pos, dx, D, lx, (0.0, 8 * D))
+    _check_admissible(pos, res.dx, lx, (0.0, 8 * D))
+    # the line cannot go through the wall, so the mover loses its normal motion and slides
+    assert np.abs(res.dx[:m, 1]).max() <= 1e-12 * D
+    mover = res.dx[-1]
+    n_end = (pos[-1] + mover) - (line[3] + res.dx[3])
+    n_end /= np.linalg.norm(n_end)
+    t_end = np.array([n_end[1], -n_end[0]])
+    assert mover @ t_end == pytest.approx(step @ t_end, rel=2e-2)
+    assert np.linalg.norm(pos[-1] + mover - (line[3] + res.dx[3])) == pytest.approx(D, rel=1e-6)
+
+
+def test_pair_across_periodic_boundary_is_resolved():
+    lx, ly = 10 * D, 4 * D
+    pos = np.array([[0.2 * D, 2 * D], [lx - 0.85 * D, 2 * D]])  # 1.05 d apart through x = 0
+    dx = np.array([[-0.1 * D, 0.0], [0.1 * D, 0.0]])
+    res = resolve_contacts(pos, dx, D, lx, (0.0, ly))
+    _check_admissible(pos, res.dx, lx, (0.0, ly))
+    np.testing.assert_allclose(res.dx[:, 0], [-0.025 * D, 0.025 * D], rtol=1e-6)
+    assert len(res.pairs) == 1
+    np.testing.assert_allclose(np.abs(res.normals[0]), [1.0, 0.0], atol=1e-12)
+
+
+def test_walls_take_the_correction_alone():
+    pos = np.array([[2 * D, 0.5 * D + 0.01 * D]])
+    res = resolve_contacts(pos, np.array([[0.03 * D, -0.05 * D]]), D, 10 * D, (0.0, 4 * D))
+    np.testing.assert_allclose(res.dx[0], [0.03 * D, -0.01 * D], rtol=1e-12)
+    assert res.wall_low.tolist() == [0] and res.wall_high.size == 0
+
+
+def test_overlapping_start_is_an_input_error():
+    pos = np.array([[2 * D, 2 * D], [2.9 * D, 2 * D]])
+    with pytest.raises(InputError, match="overlaps"):
+        resolve_contacts(pos, np.zeros_like(pos), D, 10 * D, (0.0, 4 * D))
+
+
+def test_neighbour_list_reuse_matches_fresh_search():
+    rng = np.random.default_rng(3)
+    pos, lx, ly = _hex(12, 10, 0.02)
+    nl = NeighbourList(D, lx, skin=0.3)
+    sweeps = 0
+    for _ in range(30):
+        dx = rng.normal(size=pos.shape) * 0.04 * D
+        a = resolve_contacts(pos, dx, D, lx, (0.0, ly), neighbours=nl)
+        b = resolve_contacts(pos, dx, D, lx, (0.0, ly))
+        assert np.array_equal(a.dx, b.dx)  # bit-identical (resume identity)
+        assert np.array_equal(a.pairs, b.pairs)
+        sweeps += a.n_iterations
+        pos = pos + a.dx
+        pos[:, 0] %= lx
+    assert nl.n_builds < 30 and sweeps > 0
+
+
+def test_candidate_pairs_periodic_and_complete():
+    rng = np.random.default_rng(4)
+    lx, ly = 12 * D, 6 * D
+    pos = _rsa(rng, 50, lx, ly)
+    i, j, shift = candidate_pairs(pos, 1.7 * D, lx)
+    found = {(a, b) for a, b in zip(i.tolist(), j.tolist(), strict=True)}
+    for a in range(len(pos)):
+        for b in range(a + 1, len(pos)):
+            sx = pos[a, 0] - pos[b, 0]
+            sx -= lx * np.round(sx / lx)
+            if np.hypot(sx, pos[a, 1] - pos[b, 1]) < 1.7 * D:
+                assert (a, b) in found
+
+
+def test_remove_approach_velocity_single_pair_and_tangential():
+    pos = np.array([[0.0, 0.0], [D, 0.0]])
+    v = np.array([[0.0, 1.0], [-2.0, 0.5]])  # grain 1 approaches grain 0 along x
+    out = remove_approach_velocity(v, pos, np.array([[1, 0]]), np.array([[1.0, 0.0]]))
+    np.testing.assert_allclose(out, [[-1.0, 1.0], [-1.0, 0.5]])  # tangential (y) untouched
+    # separating pairs are left alone
+    out = remove_approach_velocity(-v, pos, np.array([[1, 0]]), np.array([[1.0, 0.0]]))
+    np.testing.assert_array_equal(out, -v)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(configurations(), st.integers(0, 2**32 - 1))
+def test_no_contact_approaches_after_velocity_projection(case, seed):
+    pos, dx, lx, yb = case
+    res = resolve_contacts(pos, dx, D, lx, yb)
+    end = pos + res.dx
+    v = np.random.default_rng(seed).normal(size=pos.shape)
+    out = remove_approach_velocity(v, end, res.pairs, res.normals, diameter=D, y_bounds=yb)
+    if len(res.pairs):
+        i, j = res.pairs.T
+        u = ((out[i] - out[j]) * res.normals).sum(axis=1)
+        assert u.min() >= -1e-10 * np.abs(v).max() * 2
+    assert (out[res.wall_low, 1] >= 0).all() and (out[res.wall_high, 1] <= 0).all()
+
+
+def test_perfect_lattice_with_uniform_drag_stays_still_in_com_frame():
+    pos, lx, ly = _hex(10, 10, 0.0)  # touching everywhere
+    n = len(pos)
+    v_bar = np.tile([3e-4, -1e-3], (n, 1))
+    dx, _ = integrate_drag(np.zeros((n, 2)), v_bar, np.full(n, 6), 7.3e3, 1e-3)
+    rel, mean = to_centre_of_mass_frame(dx)
+    assert np.abs(rel).max() <= 1e-13 * np.abs(mean).max()
+    res = resolve_contacts(pos, rel, D, lx, (0.0, ly))
+    assert np.abs(res.dx).max() <= 1e-13 * np.abs(mean).max()
+    assert res.converged and res.n_scaled_back == 0
