@@ -34,7 +34,7 @@ format: setup
 	$(PY) -m ruff check --fix .
 
 bench: setup
-	$(PY) benchmarks/cell_solver.py
+	mpirun -n 2 $(PY) benchmarks/cell_solver.py
 	$(PY) benchmarks/network_step.py
 
 # The main job: the reproducibility report (PRESET=quick by default, PRESET=paper for the paper's set-up).

@@ -133,7 +133,7 @@ class DynamicsParams:
     ``triangulation``: ``incremental`` (edge flips, fast path) or ``full`` (reference).
     """
 
-    dt: float = 1e-3
+    dt: float = 1.0
     adaptive: bool = True
     max_step_fraction: float = 0.01
     triangulation: str = "incremental"

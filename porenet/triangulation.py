@@ -573,6 +573,14 @@ def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: list) -> float:
 
 _EMPTY = np.zeros(0, dtype=np.int64)
 
+#: fallbacks of :func:`repair` to the full triangulation, by reason (diagnostics)
+FALLBACK_COUNTS: dict[str, int] = {}
+
+
+def _fallback(p: np.ndarray, tri: PeriodicTriangulation, reason: str):
+    FALLBACK_COUNTS[reason] = FALLBACK_COUNTS.get(reason, 0) + 1
+    return triangulate(p, tri.lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+
 
 def _certify(px: np.ndarray, y: np.ndarray, inc: _IncState) -> tuple[bool, np.ndarray, np.ndarray]:
     """(boundary valid and unchanged, failing in-circle quads, inverted interior quads).
@@ -703,12 +711,12 @@ def repair(
     x = p[:, 0]
     y = p[:, 1]
     if y.max() >= tri.y_in or y.min() <= tri.y_out:
-        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+        return _fallback(p, tri, "line")
     px = x + TIE_BREAK_SHEAR * y
     if inc is None:
         inc = _lazy_inc(tri, x)
         if inc is None:
-            return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+            return _fallback(p, tri, "lazy")
         wrapped = True  # the reference x is unknown: recompute the shifts by minimum image
     else:
         wrapped = bool(np.abs(x - inc.ref_x).max() > 0.5 * lx)
@@ -719,7 +727,7 @@ def repair(
             )  # fmt: skip
     ok, bad_q, inv_q = _certify(px, y, inc)
     if not ok:
-        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+        return _fallback(p, tri, "boundary")
     if bad_q.size == 0 and inv_q.size == 0:
         if wrapped:
             shifts = _min_image_shifts(x, lx, tri.triangles)
@@ -754,7 +762,7 @@ def repair(
         if _orient_one(pxl, yl, lx, a, d, c) > 0 and _orient_one(pxl, yl, lx, d, b, c) > 0:
             queue.extend(fl.flip(e))
             if fl.count > max_flips:
-                return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+                return _fallback(p, tri, "maxflips_untangle")
     if inv_q.size:
         inc = _make_inc(
             lx, tri.y_in, tri.y_out, fl.quad, tri.interior, tri.hull, tri.hull_top,
@@ -762,7 +770,7 @@ def repair(
         )  # fmt: skip
         ok, bad_q, inv_q = _certify(px, y, inc)
         if not ok or inv_q.size:
-            return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+            return _fallback(p, tri, "inverted")
     # 2. Lawson flips of the edges failing the in-circle test
     stack = [int(e) for e in tri.interior[bad_q]]
     while stack:
@@ -771,19 +779,19 @@ def repair(
             continue
         stack.extend(fl.flip(e))
         if fl.count > max_flips:
-            return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+            return _fallback(p, tri, "maxflips")
 
     # 3. re-test only the quads that changed (the others passed above, same positions)
     te = np.fromiter(fl.touched_edges, dtype=np.int64)
     tt = np.fromiter(fl.touched_tris, dtype=np.int64)
     inc, cols = _patch_inc(inc, fl.quad, te, x, lx)
     if cols.size and not _certify_cols(px, y, inc, cols):
-        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+        return _fallback(p, tri, "certify_cols")
     ee = fl.edges[te]
     new_dx = x[ee[:, 1]] - x[ee[:, 0]]
     new_dx -= lx * np.rint(new_dx / lx)
     if te.size and np.abs(new_dx).max() >= MAX_EDGE_DX_FRACTION * lx:
-        return triangulate(p, lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
+        return _fallback(p, tri, "edge_dx")
     tris, tri_edges = fl.tris, fl.tri_edges
     if wrapped:
         shifts = _min_image_shifts(x, lx, tris)

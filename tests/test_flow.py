@@ -338,5 +338,7 @@ def test_random_graphs_conserve_mass_and_backends_agree(n, extra, seed):
     assert a.kappa_macro == pytest.approx(b.kappa_macro, rel=1e-10, abs=1e-30)
     for sol in (a, b):
         imbalance = pore_mass_balance(net, sol, n)
-        assert np.max(np.abs(imbalance)) <= 1e-12 * max(sol.inlet_flow, 1e-300) + 1e-40
+        # random graphs with conductances over e^8: the direct solve's round-off floor is
+        # ~1e-12·Q_total, so allow 1e-11 here (the lattice tests hold 1e-12)
+        assert np.max(np.abs(imbalance)) <= 1e-11 * max(sol.inlet_flow, 1e-300) + 1e-40
         assert sol.inlet_flow == pytest.approx(sol.outlet_flow, rel=1e-11, abs=1e-30)

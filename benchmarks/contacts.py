@@ -1,0 +1,174 @@
+"""Cost of the contact step (``resolve_contacts`` + ``remove_approach_velocity``) in real runs.
+
+    # 1. record the contact calls of S steps of a run resumed from a checkpoint
+    .venv/bin/python benchmarks/contacts.py capture CHECKPOINT_DIR --steps 50 --trace T.npz
+    # 2. replay them (timing, admissibility, agreement with another implementation)
+    .venv/bin/python benchmarks/contacts.py replay T.npz [--module /path/to/other_contacts.py]
+    # or both: step a checkpoint and report ms per step of the dynamics part
+    .venv/bin/python benchmarks/contacts.py step CHECKPOINT_DIR --steps 50
+
+CHECKPOINT_DIR is a run folder (``config.toml`` + ``checkpoint.npz``), e.g. from
+``porenet run --grains 16 --porosity 0.71 --seed 1 --max-steps 1500 --set dynamics.dt=1.0``.
+Replaying runs the calls in sequence with one ``NeighbourList`` (as in the simulation) and, with
+``--module``, the same calls with another implementation of the module (e.g. an old version), and
+reports the largest difference of the corrected displacements and velocities.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import porenet.contacts as contacts
+import porenet.simulation as simulation
+from porenet.io import read_npz
+from porenet.params import load_config
+
+
+def _load(run_dir: str) -> simulation.Simulation:
+    d = Path(run_dir)
+    cfg = load_config(d / "config.toml")
+    cfg = cfg.with_overrides({"run.max_steps": 10**9, "run.checkpoint_every": 10**9})
+    return simulation.Simulation.from_checkpoint(cfg, read_npz(d / "checkpoint.npz"))
+
+
+def capture(run_dir: str, steps: int, trace: str) -> None:
+    sim = _load(run_dir)
+    calls: list[dict[str, np.ndarray]] = []
+    real_rc, real_rv = simulation.resolve_contacts, simulation.remove_approach_velocity
+
+    def rc(positions, dx, diameter, lx, y_bounds, **kw):
+        calls.append({"positions": positions.copy(), "dx": np.array(dx)})
+        return real_rc(positions, dx, diameter, lx, y_bounds, **kw)
+
+    def rv(v, positions, pairs, normals, **kw):
+        calls[-1].update(v=np.array(v), frame_velocity=np.asarray(kw["frame_velocity"]))
+        return real_rv(v, positions, pairs, normals, **kw)
+
+    simulation.resolve_contacts, simulation.remove_approach_velocity = rc, rv
+    try:
+        for _ in range(steps):
+            sim.step()
+    finally:
+        simulation.resolve_contacts, simulation.remove_approach_velocity = real_rc, real_rv
+    out = {"diameter": np.array(sim.diameter), "lx": np.array(sim.lx), "ly": np.array(sim.ly)}
+    for k, c in enumerate(calls):
+        for key, val in c.items():
+            out[f"{k}_{key}"] = val
+    np.savez_compressed(trace, n_calls=np.array(len(calls)), **out)
+    print(f"{len(calls)} calls, {len(sim.state.positions)} grains -> {trace}")
+
+
+def _replay(mod, tr: dict, repeat: int) -> tuple[float, float, list, int]:
+    d, lx, ly = float(tr["diameter"]), float(tr["lx"]), float(tr["ly"])
+    yb = (0.0, ly)
+    best_rc = best_rv = np.inf
+    outs: list = []
+    n_contacts = 0
+    for _ in range(repeat):
+        nl = mod.NeighbourList(d, lx)
+        t_rc = t_rv = 0.0
+        outs = []
+        n_contacts = 0
+        for k in range(int(tr["n_calls"])):
+            pos, dx = tr[f"{k}_positions"], tr[f"{k}_dx"]
+            t0 = time.perf_counter()
+            res = mod.resolve_contacts(pos, dx, d, lx, yb, neighbours=nl)
+            t1 = time.perf_counter()
+            v = mod.remove_approach_velocity(
+                tr[f"{k}_v"],
+                pos + res.dx,
+                res.pairs,
+                res.normals,
+                diameter=d,
+                lx=lx,
+                y_bounds=yb,
+                frame_velocity=tr[f"{k}_frame_velocity"],
+            )
+            t2 = time.perf_counter()
+            t_rc += t1 - t0
+            t_rv += t2 - t1
+            outs.append((res, v))
+            n_contacts += len(res.pairs)
+            end = pos + res.dx
+            assert contacts.overlaps(end, d, lx) <= 1e-9 * d, k
+            assert end[:, 1].min() >= d / 2 - 1e-12 * d and end[:, 1].max() <= ly - d / 2 + 1e-12 * d
+        best_rc, best_rv = min(best_rc, t_rc), min(best_rv, t_rv)
+    return best_rc, best_rv, outs, n_contacts
+
+
+def replay(trace: str, module: str | None, repeat: int) -> None:
+    tr = dict(np.load(trace))
+    n = int(tr["n_calls"])
+    mods = [("current", contacts)]
+    if module:
+        spec = importlib.util.spec_from_file_location("other_contacts", module)
+        assert spec is not None and spec.loader is not None
+        other = importlib.util.module_from_spec(spec)
+        sys.modules["other_contacts"] = other
+        spec.loader.exec_module(other)
+        mods.append((module, other))
+    results = {}
+    for name, mod in mods:
+        t_rc, t_rv, outs, nc = _replay(mod, tr, repeat)
+        results[name] = outs
+        print(
+            f"{name}: {n} calls, {len(tr['0_positions'])} grains, {nc / n:.0f} contacts/step: "
+            f"resolve_contacts {t_rc / n * 1e3:.2f} ms, remove_approach_velocity "
+            f"{t_rv / n * 1e3:.2f} ms, total {(t_rc + t_rv) / n * 1e3:.2f} ms per step"
+        )
+    if module:
+        d = float(tr["diameter"])
+        a, b = results["current"], results[module]
+        ddx = max(float(np.abs(x[0].dx - y[0].dx).max()) for x, y in zip(a, b, strict=True))
+        vs = max(float(np.abs(tr[f"{k}_v"]).max()) for k in range(n))
+        dv = max(float(np.abs(x[1] - y[1]).max()) for x, y in zip(a, b, strict=True))
+        print(f"max |dx_current - dx_other| = {ddx / d:.3g} d; max |v diff| = {dv / vs:.3g} max|v|")
+
+
+def step(run_dir: str, steps: int) -> None:
+    sim = _load(run_dir)
+    for k in sim.timings:
+        sim.timings[k] = 0.0
+    t0 = time.perf_counter()
+    contacts_seen = 0
+    for _ in range(steps):
+        contacts_seen += sim.step().contacts
+    wall = time.perf_counter() - t0
+    split = ", ".join(f"{k} {v / steps * 1e3:.2f}" for k, v in sim.timings.items())
+    print(
+        f"{len(sim.state.positions)} grains, {contacts_seen / steps:.0f} contacts/step: "
+        f"{wall / steps * 1e3:.2f} ms per step ({split} ms)"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("capture")
+    c.add_argument("run_dir")
+    c.add_argument("--steps", type=int, default=50)
+    c.add_argument("--trace", required=True)
+    r = sub.add_parser("replay")
+    r.add_argument("trace")
+    r.add_argument("--module")
+    r.add_argument("--repeat", type=int, default=3)
+    s = sub.add_parser("step")
+    s.add_argument("run_dir")
+    s.add_argument("--steps", type=int, default=50)
+    args = ap.parse_args()
+    if args.cmd == "capture":
+        capture(args.run_dir, args.steps, args.trace)
+    elif args.cmd == "replay":
+        replay(args.trace, args.module, args.repeat)
+    else:
+        step(args.run_dir, args.steps)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""The reproducibility report and the porosity sweep, end to end on a tiny grid."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from porenet.cli import main as porenet_main
+from porenet.errors import InputError
+from porenet.sweep import parse_porosities, run_folder
+from verification.report import build_report
+
+
+def test_parse_porosities():
+    assert parse_porosities("0.57,0.71") == [0.57, 0.71]
+    assert parse_porosities("0.57:0.63:0.03") == [0.57, 0.6, 0.63]
+    for bad in ("", "a,b", "0.5:0.6:0"):
+        with pytest.raises(InputError):
+            parse_porosities(bad)
+
+
+def test_sweep_skips_finished_runs(tmp_path, capsys):
+    argv = ["sweep", "--porosity", "0.6,0.75", "--realizations", "2", "--grains", "6",
+            "--max-steps", "5", "--out", str(tmp_path), "--json"]
+    assert porenet_main(argv) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first == {"runs": 4, "out": str(tmp_path), "finished": 4}
+    stamp = (run_folder(tmp_path, 0.6, 1) / "summary.json").stat().st_mtime_ns
+    assert porenet_main(argv) == 0
+    capsys.readouterr()
+    assert (run_folder(tmp_path, 0.6, 1) / "summary.json").stat().st_mtime_ns == stamp
+
+
+def test_sweep_bad_input(tmp_path, capsys):
+    argv = ["sweep", "--porosity", "0.3", "--realizations", "1", "--out", str(tmp_path)]
+    assert porenet_main(argv) == 2
+    assert "network.porosity = 0.3" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_tiny_report_end_to_end(tmp_path):
+    index = build_report("tiny", jobs=1, runs_dir=tmp_path / "runs", docs_dir=tmp_path / "docs",
+                         log=lambda *a: None)
+    text = index.read_text()
+    for fig in ("conf_0.57.png", "conf_0.71.png", "conf_0.80.png", "grud.png", "kappa_p.png",
+                "k2.png"):
+        assert (tmp_path / "docs" / fig).stat().st_size > 1000, fig
+        assert fig in text
+    numbers = json.loads((tmp_path / "docs" / "numbers.json").read_text())
+    assert set(numbers["peaks"]) == {"0.57", "0.71", "0.8"}
+    assert {"a", "b", "a_err", "b_err", "phi_divergence"} <= set(numbers["fit"])
+    assert "## Comparison with the paper" in text and "## Provenance" in text
