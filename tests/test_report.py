@@ -21,8 +21,20 @@ def test_parse_porosities():
 
 
 def test_sweep_skips_finished_runs(tmp_path, capsys):
-    argv = ["sweep", "--porosity", "0.6,0.75", "--realizations", "2", "--grains", "6",
-            "--max-steps", "5", "--out", str(tmp_path), "--json"]
+    argv = [
+        "sweep",
+        "--porosity",
+        "0.6,0.75",
+        "--realizations",
+        "2",
+        "--grains",
+        "6",
+        "--max-steps",
+        "5",
+        "--out",
+        str(tmp_path),
+        "--json",
+    ]
     assert porenet_main(argv) == 0
     first = json.loads(capsys.readouterr().out)
     assert first == {"runs": 4, "out": str(tmp_path), "finished": 4}
@@ -40,11 +52,18 @@ def test_sweep_bad_input(tmp_path, capsys):
 
 
 def test_tiny_report_end_to_end(tmp_path):
-    index = build_report("tiny", jobs=1, runs_dir=tmp_path / "runs", docs_dir=tmp_path / "docs",
-                         log=lambda *a: None)
+    index = build_report(
+        "tiny", jobs=1, runs_dir=tmp_path / "runs", docs_dir=tmp_path / "docs", log=lambda *a: None
+    )
     text = index.read_text()
-    for fig in ("conf_0.57.png", "conf_0.71.png", "conf_0.80.png", "grud.png", "kappa_p.png",
-                "k2.png"):
+    for fig in (
+        "conf_0.57.png",
+        "conf_0.71.png",
+        "conf_0.80.png",
+        "grud.png",
+        "kappa_p.png",
+        "k2.png",
+    ):
         assert (tmp_path / "docs" / fig).stat().st_size > 1000, fig
         assert fig in text
     numbers = json.loads((tmp_path / "docs" / "numbers.json").read_text())

@@ -93,8 +93,14 @@ def test_resume_gives_the_uninterrupted_result(tmp_path):
 
 def test_run_folder_holds_what_reproduces_it(tmp_path):
     start_run(small_config(**{"run.max_steps": 5}), tmp_path / "r", progress=None)
-    for name in ("config.toml", "provenance.json", "checkpoint.npz", "state_final.npz",
-                 "timeseries.csv", "summary.json"):
+    for name in (
+        "config.toml",
+        "provenance.json",
+        "checkpoint.npz",
+        "state_final.npz",
+        "timeseries.csv",
+        "summary.json",
+    ):
         assert (tmp_path / "r" / name).is_file(), name
     final = np.load(tmp_path / "r" / "state_final.npz")
     assert final["positions"].shape == (64, 2)
@@ -104,7 +110,10 @@ def test_run_folder_holds_what_reproduces_it(tmp_path):
 
 
 def test_cli_network_json(capsys):
-    assert porenet_main(["network", "--porosity", "0.71", "--grains", "8", "--seed", "1", "--json"]) == 0
+    assert (
+        porenet_main(["network", "--porosity", "0.71", "--grains", "8", "--seed", "1", "--json"])
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     for key in ("kappa_over_kappa0", "porosity", "pores", "throats"):
         assert key in out
@@ -137,7 +146,19 @@ def test_cli_run_bad_input_leaves_no_folder(tmp_path, capsys):
 
 def test_cli_run_resume_show_export(tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["run", "--grains", "8", "--seed", "2", "--max-steps", "10", "--out", str(out), "--quiet", "--json"]
+    argv = [
+        "run",
+        "--grains",
+        "8",
+        "--seed",
+        "2",
+        "--max-steps",
+        "10",
+        "--out",
+        str(out),
+        "--quiet",
+        "--json",
+    ]
     assert porenet_main(argv) == 0
     first = json.loads(capsys.readouterr().out)
     assert first["steps"] == 10

@@ -22,7 +22,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.what == "report":
             from verification.report import build_report
 
-            build_report(args.preset, jobs=args.jobs, runs_dir=args.runs_dir, docs_dir=args.docs_dir)
+            build_report(
+                args.preset, jobs=args.jobs, runs_dir=args.runs_dir, docs_dir=args.docs_dir
+            )
         else:
             from verification.cell import build_cell_document
 

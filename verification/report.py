@@ -63,21 +63,41 @@ class Preset:
     overrides: dict = field(default_factory=dict)
 
     def config(self) -> SimulationConfig:
-        base = {"network.nx": self.grains, "network.ny": self.grains,
-                "run.max_steps": self.max_steps}
+        base = {
+            "network.nx": self.grains,
+            "network.ny": self.grains,
+            "run.max_steps": self.max_steps,
+        }
         base.update(self.overrides)
         return SimulationConfig().with_overrides(base)
 
 
 PRESETS = {
-    "quick": Preset("quick", grains=16, realizations=2, porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
-                    max_steps=3000),
-    "paper": Preset("paper", grains=40, realizations=5,
-                    porosities=(0.57, 0.60, 0.63, 0.66, 0.69, 0.71, 0.74, 0.77, 0.80),
-                    max_steps=20000, sensitivity_realizations=5),
+    "quick": Preset(
+        "quick",
+        grains=16,
+        realizations=2,
+        porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
+        max_steps=3000,
+    ),
+    "paper": Preset(
+        "paper",
+        grains=40,
+        realizations=5,
+        porosities=(0.57, 0.60, 0.63, 0.66, 0.69, 0.71, 0.74, 0.77, 0.80),
+        max_steps=20000,
+        sensitivity_realizations=5,
+    ),
     # the smallest end-to-end run, for the test suite
-    "tiny": Preset("tiny", grains=6, realizations=2, porosities=(0.57, 0.71, 0.80), max_steps=30,
-                   sensitivity_realizations=1, deltas=(0.01, 0.1)),
+    "tiny": Preset(
+        "tiny",
+        grains=6,
+        realizations=2,
+        porosities=(0.57, 0.71, 0.80),
+        max_steps=30,
+        sensitivity_realizations=1,
+        deltas=(0.01, 0.1),
+    ),
 }
 
 
@@ -116,7 +136,9 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
         k = np.array([s["kappa_over_kappa0"] for s in summaries])
         stats[phi] = {
             "kappa_ratio_mean": float(k.mean()),
-            "kappa_ratio_se": float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else float("nan"),
+            "kappa_ratio_se": float(k.std(ddof=1) / np.sqrt(len(k)))
+            if len(k) > 1
+            else float("nan"),
             "steps_mean": float(np.mean([s["steps"] for s in summaries])),
             "steady": int(sum(s["status"] == "steady" for s in summaries)),
             "runs": len(summaries),
@@ -126,8 +148,13 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
     return stats
 
 
-def build_report(preset_name: str = "quick", jobs: int = 2, runs_dir: Path | None = None,
-                 docs_dir: Path | None = None, log=print) -> Path:
+def build_report(
+    preset_name: str = "quick",
+    jobs: int = 2,
+    runs_dir: Path | None = None,
+    docs_dir: Path | None = None,
+    log=print,
+) -> Path:
     t_start = time.perf_counter()
     preset = PRESETS[preset_name]
     runs = Path(runs_dir or ROOT / "out" / "report" / preset.name)
@@ -139,8 +166,10 @@ def build_report(preset_name: str = "quick", jobs: int = 2, runs_dir: Path | Non
 
     # 1. the main sweep -----------------------------------------------------------------------
     main_runs = runs / "main"
-    log(f"report[{preset.name}]: {len(preset.porosities)} porosities × {preset.realizations} "
-        f"realizations, {preset.grains}×{preset.grains} grains → {main_runs}")
+    log(
+        f"report[{preset.name}]: {len(preset.porosities)} porosities × {preset.realizations} "
+        f"realizations, {preset.grains}×{preset.grains} grains → {main_runs}"
+    )
     run_sweep(config, tasks_for(main_runs, list(preset.porosities), preset.realizations), jobs=jobs)
 
     # 2. analysis -----------------------------------------------------------------------------
@@ -180,9 +209,15 @@ def build_report(preset_name: str = "quick", jobs: int = 2, runs_dir: Path | Non
     kap = np.array([r["kappa_over_d2"] for r in curve.table]) / curve.kappa0_over_d2
     rel = np.array([r["rel_error"] for r in curve.table])
     lo, hi = curve.polynomial_range
-    plot_permeability_curve(docs / "k2.png", w, kap, rel,
-                            lambda x: np.polyval(np.asarray(curve.polynomial)[::-1], x), (lo, hi),
-                            interpolant=curve.kappa_ratio)
+    plot_permeability_curve(
+        docs / "k2.png",
+        w,
+        kap,
+        rel,
+        lambda x: np.polyval(np.asarray(curve.polynomial)[::-1], x),
+        (lo, hi),
+        interpolant=curve.kappa_ratio,
+    )
     _ = table
 
     # 4. sensitivity ------------------------------------------------------------------------------
@@ -195,30 +230,49 @@ def build_report(preset_name: str = "quick", jobs: int = 2, runs_dir: Path | Non
         folder = runs / "sensitivity" / label
         run_sweep(cfg, tasks_for(folder, [sens_phi], len(sens_seeds)), jobs=jobs)
         folders = [run_folder(folder, sens_phi, s) for s in sens_seeds]
-        h = mean_histogram(_angles_for(folders, d, lx_of.get(sens_phi, cfg.box[0]), DEFAULT_DELTA), bins=36)
+        h = mean_histogram(
+            _angles_for(folders, d, lx_of.get(sens_phi, cfg.box[0]), DEFAULT_DELTA), bins=36
+        )
         pk = histogram_peaks(h, fold=True)
         ks = [_summary(f)["kappa_over_kappa0"] for f in folders]
-        return [label, ", ".join(f"{a:.0f}°" for a in pk.angles[:3]), float(np.mean(ks)),
-                float(np.mean([_summary(f)["touching_pairs"] for f in folders]))]
+        return [
+            label,
+            ", ".join(f"{a:.0f}°" for a in pk.angles[:3]),
+            float(np.mean(ks)),
+            float(np.mean([_summary(f)["touching_pairs"] for f in folders])),
+        ]
 
     base_folders = [run_folder(main_runs, sens_phi, s) for s in sens_seeds]
     base_h = mean_histogram(_angles_for(base_folders, d, lx_of[sens_phi], DEFAULT_DELTA), bins=36)
-    sens_rows.append(["reference", ", ".join(f"{a:.0f}°" for a in histogram_peaks(base_h, fold=True).angles[:3]),
-                      float(np.mean([_summary(f)["kappa_over_kappa0"] for f in base_folders])),
-                      float(np.mean([_summary(f)["touching_pairs"] for f in base_folders]))])
+    sens_rows.append(
+        [
+            "reference",
+            ", ".join(f"{a:.0f}°" for a in histogram_peaks(base_h, fold=True).angles[:3]),
+            float(np.mean([_summary(f)["kappa_over_kappa0"] for f in base_folders])),
+            float(np.mean([_summary(f)["touching_pairs"] for f in base_folders])),
+        ]
+    )
     frac = config.dynamics.max_step_fraction
-    sens_rows.append(sens_case("dt_halved", {"dynamics.max_step_fraction": frac / 2,
-                                             "dynamics.dt": config.dynamics.dt / 2,
-                                             "run.max_steps": 2 * preset.max_steps,
-                                             "run.steady_window": 2 * config.run.steady_window}))
+    sens_rows.append(
+        sens_case(
+            "dt_halved",
+            {
+                "dynamics.max_step_fraction": frac / 2,
+                "dynamics.dt": config.dynamics.dt / 2,
+                "run.max_steps": 2 * preset.max_steps,
+                "run.steady_window": 2 * config.run.steady_window,
+            },
+        )
+    )
     dp = config.flow.pressure_drop
     sens_rows.append(sens_case("pressure_x10", {"flow.pressure_drop": 10 * dp}))
     sens_rows.append(sens_case("pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
     alt_curve = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
     if alt_curve.is_file():
         sens_rows.append(sens_case("cell_length_2w", {"curve": str(alt_curve)}))
-    delta_table = delta_sensitivity([_final_positions(f) for f in base_folders], d, lx_of[sens_phi],
-                                    list(preset.deltas))
+    delta_table = delta_sensitivity(
+        [_final_positions(f) for f in base_folders], d, lx_of[sens_phi], list(preset.deltas)
+    )
 
     # 5. the document -------------------------------------------------------------------------------
     wall = time.perf_counter() - t_start
@@ -228,24 +282,57 @@ def build_report(preset_name: str = "quick", jobs: int = 2, runs_dir: Path | Non
         "config": config.to_dict(),
         "peaks": {str(p): [float(a) for a in peaks[p].angles] for p in peaks},
         "kappa": {str(p): v for p, v in kstats.items()},
-        "fit": {"a": fit.a, "b": fit.b, "a_err": fit.a_err, "b_err": fit.b_err,
-                "phi_divergence": fit.phi_divergence, "phi_divergence_err": fit.phi_divergence_err,
-                "chi2_reduced": fit.chi2_reduced, "method": fit.method},
+        "fit": {
+            "a": fit.a,
+            "b": fit.b,
+            "a_err": fit.a_err,
+            "b_err": fit.b_err,
+            "phi_divergence": fit.phi_divergence,
+            "phi_divergence_err": fit.phi_divergence_err,
+            "chi2_reduced": fit.chi2_reduced,
+            "method": fit.method,
+        },
         "sensitivity": sens_rows,
         "wall_time_s": wall,
         "curve_provisional": bool(curve.provisional),
         "provenance": provenance(),
     }
     write_json_atomic(docs / "numbers.json", numbers)
-    write_text_atomic(docs / "index.md", _markdown(preset, config, curve, kstats, peaks, fit,
-                                                    conf_pngs, sens_rows, delta_table, wall,
-                                                    run_wall, numbers["provenance"]))
+    write_text_atomic(
+        docs / "index.md",
+        _markdown(
+            preset,
+            config,
+            curve,
+            kstats,
+            peaks,
+            fit,
+            conf_pngs,
+            sens_rows,
+            delta_table,
+            wall,
+            run_wall,
+            numbers["provenance"],
+        ),
+    )
     log(f"report[{preset.name}]: wrote {docs / 'index.md'} in {wall:.0f} s")
     return docs / "index.md"
 
 
-def _markdown(preset, config, curve, kstats, peaks, fit, conf_pngs, sens_rows, delta_table, wall,
-              run_wall, prov) -> str:
+def _markdown(
+    preset,
+    config,
+    curve,
+    kstats,
+    peaks,
+    fit,
+    conf_pngs,
+    sens_rows,
+    delta_table,
+    wall,
+    run_wall,
+    prov,
+) -> str:
     d = config.grains.diameter
     lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
     lines += [
@@ -256,87 +343,167 @@ def _markdown(preset, config, curve, kstats, peaks, fit, conf_pngs, sens_rows, d
         "",
     ]
     if curve.provisional:
-        lines += ["> **The permeability curve used here is PROVISIONAL** (`porenet/data/"
-                  "permeability_curve.json` says so): the throat conductances do not yet come from "
-                  "the computed Stokes cell. Treat every number as a test of the pipeline, not as a "
-                  "result.", ""]
+        lines += [
+            "> **The permeability curve used here is PROVISIONAL** (`porenet/data/"
+            "permeability_curve.json` says so): the throat conductances do not yet come from "
+            "the computed Stokes cell. Treat every number as a test of the pipeline, not as a "
+            "result.",
+            "",
+        ]
     lines += [
-        "## Set-up", "",
-        _md_table(["quantity", "value"], [
-            ["grains", f"{preset.grains}×{preset.grains}"],
-            ["realizations per porosity", preset.realizations],
-            ["porosities", ", ".join(f"{p:.2f}" for p in preset.porosities)],
-            ["d, ρ, μ", f"{d:g} m, {config.grains.density:g} kg/m³, {config.fluid.viscosity:g} Pa·s"],
-            ["Δp", f"{config.flow.pressure_drop:g} Pa"],
-            ["step cap", preset.max_steps],
-            ["steady state", f"max COM-frame displacement over {config.run.steady_window} steps "
-                             f"< {config.run.steady_tol:g}·d"],
-            ["time step", f"adaptive={config.dynamics.adaptive}, ≤ {config.dynamics.dt:g} s, "
-                          f"≤ {config.dynamics.max_step_fraction:g}·d per step"],
-        ]), "",
-        "## Final configurations (paper Fig. 6, `conf`)", "",
+        "## Set-up",
+        "",
+        _md_table(
+            ["quantity", "value"],
+            [
+                ["grains", f"{preset.grains}×{preset.grains}"],
+                ["realizations per porosity", preset.realizations],
+                ["porosities", ", ".join(f"{p:.2f}" for p in preset.porosities)],
+                [
+                    "d, ρ, μ",
+                    f"{d:g} m, {config.grains.density:g} kg/m³, {config.fluid.viscosity:g} Pa·s",
+                ],
+                ["Δp", f"{config.flow.pressure_drop:g} Pa"],
+                ["step cap", preset.max_steps],
+                [
+                    "steady state",
+                    f"max COM-frame displacement over {config.run.steady_window} steps "
+                    f"< {config.run.steady_tol:g}·d",
+                ],
+                [
+                    "time step",
+                    f"adaptive={config.dynamics.adaptive}, ≤ {config.dynamics.dt:g} s, "
+                    f"≤ {config.dynamics.max_step_fraction:g}·d per step",
+                ],
+            ],
+        ),
+        "",
+        "## Final configurations (paper Fig. 6, `conf`)",
+        "",
     ]
     for phi, png in conf_pngs.items():
         s = kstats[phi]
         lines.append(f"![φ = {phi:.2f}]({png})")
         lines.append("")
-        lines.append(f"φ = {phi:.2f}: mean {s['steps_mean']:.0f} steps, {s['steady']}/{s['runs']} "
-                     f"runs steady (paper: {PAPER['steps'].get(phi, '—')} steps).")
+        lines.append(
+            f"φ = {phi:.2f}: mean {s['steps_mean']:.0f} steps, {s['steady']}/{s['runs']} "
+            f"runs steady (paper: {PAPER['steps'].get(phi, '—')} steps)."
+        )
         lines.append("")
-    lines += ["## Angle histograms of touching pairs (paper Fig. 7, `grud`)", "",
-              "![histograms](grud.png)", "",
-              _md_table(["φ", "our peaks (folded to [0°, 90°]; α and 180° − α)", "paper"],
-                        [[f"{p:.2f}", ", ".join(f"{a:.0f}°" for a in peaks[p].angles) or "none",
-                          PAPER["peaks"].get(p, "—")] for p in peaks]), ""]
-    lines += ["## Macroscopic permeability vs porosity (paper Fig. 8, `kappa_p`)", "",
-              "![kappa vs porosity](kappa_p.png)", "",
-              _md_table(["φ", "κ_macro/κ0", "± s.e.", "runs steady"],
-                        [[f"{p:.2f}", v["kappa_ratio_mean"], v["kappa_ratio_se"],
-                          f"{v['steady']}/{v['runs']}"] for p, v in kstats.items()]), "",
-              _md_table(["fit κ/κ0 = (a + b ln φ)⁻¹", "ours", "paper"], [
-                  ["a", f"{fit.a:.3g} ± {fit.a_err:.2g}", PAPER["a"]],
-                  ["b", f"{fit.b:.3g} ± {fit.b_err:.2g}", PAPER["b"]],
-                  ["φ where κ diverges, exp(−a/b)",
-                   f"{fit.phi_divergence:.3g} ± {fit.phi_divergence_err:.2g}",
-                   f"{np.exp(-PAPER['a'] / PAPER['b']):.3g}"],
-              ]), ""]
-    lines += ["## The cell's permeability curve (paper Fig. 5, `k2`)", "", "![k2](k2.png)", "",
-              f"κ0 = {curve.kappa0_over_d2:.5g}·d²; quartic fitted on w/d ∈ "
-              f"[{curve.polynomial_range[0]}, {curve.polynomial_range[1]}]; the network uses the "
-              "monotone interpolant of the table over the whole range (see docs/flow.md).", ""]
-    lines += ["## Sensitivity", "",
-              f"At φ = {preset.sensitivity_porosity:.2f}, {preset.sensitivity_realizations} "
-              "realizations each (same seeds as the main runs):", "",
-              _md_table(["case", "histogram peaks (folded)", "κ_macro/κ0", "touching pairs"],
-                        sens_rows), "",
-              "Touching tolerance δ (same final states, pairs with distance ≤ d(1 + δ)):", "",
-              delta_table.to_markdown(), ""]
+    lines += [
+        "## Angle histograms of touching pairs (paper Fig. 7, `grud`)",
+        "",
+        "![histograms](grud.png)",
+        "",
+        _md_table(
+            ["φ", "our peaks (folded to [0°, 90°]; α and 180° − α)", "paper"],
+            [
+                [
+                    f"{p:.2f}",
+                    ", ".join(f"{a:.0f}°" for a in peaks[p].angles) or "none",
+                    PAPER["peaks"].get(p, "—"),
+                ]
+                for p in peaks
+            ],
+        ),
+        "",
+    ]
+    lines += [
+        "## Macroscopic permeability vs porosity (paper Fig. 8, `kappa_p`)",
+        "",
+        "![kappa vs porosity](kappa_p.png)",
+        "",
+        _md_table(
+            ["φ", "κ_macro/κ0", "± s.e.", "runs steady"],
+            [
+                [
+                    f"{p:.2f}",
+                    v["kappa_ratio_mean"],
+                    v["kappa_ratio_se"],
+                    f"{v['steady']}/{v['runs']}",
+                ]
+                for p, v in kstats.items()
+            ],
+        ),
+        "",
+        _md_table(
+            ["fit κ/κ0 = (a + b ln φ)⁻¹", "ours", "paper"],
+            [
+                ["a", f"{fit.a:.3g} ± {fit.a_err:.2g}", PAPER["a"]],
+                ["b", f"{fit.b:.3g} ± {fit.b_err:.2g}", PAPER["b"]],
+                [
+                    "φ where κ diverges, exp(−a/b)",
+                    f"{fit.phi_divergence:.3g} ± {fit.phi_divergence_err:.2g}",
+                    f"{np.exp(-PAPER['a'] / PAPER['b']):.3g}",
+                ],
+            ],
+        ),
+        "",
+    ]
+    lines += [
+        "## The cell's permeability curve (paper Fig. 5, `k2`)",
+        "",
+        "![k2](k2.png)",
+        "",
+        f"κ0 = {curve.kappa0_over_d2:.5g}·d²; quartic fitted on w/d ∈ "
+        f"[{curve.polynomial_range[0]}, {curve.polynomial_range[1]}]; the network uses the "
+        "monotone interpolant of the table over the whole range (see docs/flow.md).",
+        "",
+    ]
+    lines += [
+        "## Sensitivity",
+        "",
+        f"At φ = {preset.sensitivity_porosity:.2f}, {preset.sensitivity_realizations} "
+        "realizations each (same seeds as the main runs):",
+        "",
+        _md_table(["case", "histogram peaks (folded)", "κ_macro/κ0", "touching pairs"], sens_rows),
+        "",
+        "Touching tolerance δ (same final states, pairs with distance ≤ d(1 + δ)):",
+        "",
+        delta_table.to_markdown(),
+        "",
+    ]
     lines += ["## Comparison with the paper", "", _discussion(preset, peaks, fit, kstats), ""]
-    lines += ["## Provenance", "", _md_table(["item", "value"], [
-        ["commit", prov["commit"]],
-        *[[k, v] for k, v in prov["versions"].items()],
-        ["curve provisional", curve.provisional],
-        ["seeds", f"1 … {preset.realizations} per porosity"],
-    ]), "", "The resolved configuration of each run is `config.toml` in its run folder "
-        f"(`out/report/{preset.name}/`); `numbers.json` beside this page holds every number shown."]
+    lines += [
+        "## Provenance",
+        "",
+        _md_table(
+            ["item", "value"],
+            [
+                ["commit", prov["commit"]],
+                *[[k, v] for k, v in prov["versions"].items()],
+                ["curve provisional", curve.provisional],
+                ["seeds", f"1 … {preset.realizations} per porosity"],
+            ],
+        ),
+        "",
+        "The resolved configuration of each run is `config.toml` in its run folder "
+        f"(`out/report/{preset.name}/`); `numbers.json` beside this page holds every number shown.",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def _discussion(preset, peaks, fit, kstats) -> str:
     parts = []
     if preset.grains < 40 or preset.realizations < 5:
-        parts.append(f"This preset is smaller than the paper's ({preset.grains}×{preset.grains} "
-                     f"grains, {preset.realizations} realizations instead of 40×40 and 5): the "
-                     "histograms are noisier and finite-size effects of the inlet and outlet "
-                     "lines are larger. The paper preset (`make report PRESET=paper`) is the one "
-                     "to compare.")
+        parts.append(
+            f"This preset is smaller than the paper's ({preset.grains}×{preset.grains} "
+            f"grains, {preset.realizations} realizations instead of 40×40 and 5): the "
+            "histograms are noisier and finite-size effects of the inlet and outlet "
+            "lines are larger. The paper preset (`make report PRESET=paper`) is the one "
+            "to compare."
+        )
     not_steady = [p for p, v in kstats.items() if v["steady"] < v["runs"]]
     if not_steady:
-        parts.append("Runs that hit the step cap before the steady-state criterion: φ = "
-                     + ", ".join(f"{p:.2f}" for p in not_steady)
-                     + "; their statistics describe the state at the cap.")
-    parts.append(f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
-                 f"against the paper's a = {PAPER['a']}, b = {PAPER['b']}; the porosity where "
-                 f"our fit diverges is {fit.phi_divergence:.3g} (paper's: "
-                 f"{np.exp(-PAPER['a'] / PAPER['b']):.3g}).")
+        parts.append(
+            "Runs that hit the step cap before the steady-state criterion: φ = "
+            + ", ".join(f"{p:.2f}" for p in not_steady)
+            + "; their statistics describe the state at the cap."
+        )
+    parts.append(
+        f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
+        f"against the paper's a = {PAPER['a']}, b = {PAPER['b']}; the porosity where "
+        f"our fit diverges is {fit.phi_divergence:.3g} (paper's: "
+        f"{np.exp(-PAPER['a'] / PAPER['b']):.3g})."
+    )
     return "\n\n".join(parts)
