@@ -20,7 +20,14 @@ line. There are no x boundaries. The real triangles form an annulus: V − E + T
 Ties (cocircular grains, e.g. a perfect square lattice) are broken deterministically by
 triangulating the sheared points (x + TIE_BREAK_SHEAR·y, y); every square of a perfect lattice
 then gets the same diagonal (from its bottom-right to its top-left corner). The incremental
-path uses the same sheared coordinates, so both paths define the same triangulation.
+path uses the same sheared coordinates, and the mirror images of the sheared points, so both
+paths define the same triangulation. The mirror construction makes (a, b, a', b') cocircular
+for every hull edge (an isosceles trapezoid; grains resting on a wall at equal y make it a
+rectangle): those ties only split band triangles, which have a mirror vertex and are dropped.
+
+The incremental path (:func:`repair`) keeps the triangulation valid by local changes: edge
+flips inside, and a grain entering or leaving a boundary chain (the chain is the lower
+envelope, along the line, of the grains' squared distances), see docs/network.md.
 
 Conventions
 -----------
@@ -62,17 +69,24 @@ _SPARSE = "the grain layer is too sparse to form a periodic strip of pores betwe
 
 @dataclass
 class _IncState:
-    """Cached index arrays of the incremental path (internal; rebuilt after flips/wraps)."""
+    """Cached index arrays of the vectorised test of :func:`repair` (internal).
 
-    qidx: np.ndarray  # (4, Q) quad vertices, indices into grains + mirror points
-    off: np.ndarray  # (3, Q) x offsets (m) putting vertices 1..3 at their image near vertex 0
-    n_int: int  # the first n_int quads are the interior edges, then 3 blocks of n_hull
+    Columns: one quad per edge (by edge index; hull edges point at four fixed synthetic
+    vertices that always pass), then three blocks of one quad per hull edge (in ``hull``
+    order). Vertex indices: grains [0, N), the synthetic vertices [N, N + 4), the mirror images
+    of the hull edges' vertex a [N + 4, N + 4 + H).
+    """
+
+    qidx: np.ndarray  # (4, E + 3H) quad vertices
+    off: np.ndarray  # (3, E + 3H) x offsets (m) putting vertices 1..3 at their image near vertex 0
+    n_edges: int
     n_hull: int
     msrc: np.ndarray  # (H,) grain mirrored for each hull edge (its vertex a)
     m2l: np.ndarray  # (H,) twice the y of that hull edge's line, m
     s4: float  # (mean spacing)^4, m^4, scale of the in-circle determinant
     ref_x: np.ndarray  # (N,) x the shifts refer to, m
-    col_of_edge: np.ndarray  # (E,) column of each interior edge's quad / hull edge's k-quad
+    syn_x: np.ndarray  # (4,) synthetic vertices (a passing quad of size ~ the mean spacing), m
+    syn_y: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -239,22 +253,63 @@ def _hull_chains(
     dx = px[b] - px[a]
     dx -= lx * np.rint(dx / lx)
     top = dx < 0
-    prev = np.full(hull.shape[0], -1, dtype=np.int64)
-    nxt = np.full(hull.shape[0], -1, dtype=np.int64)
-    for flag in (True, False):
-        sel = np.flatnonzero(top == flag)
-        start = {int(a[h]): h for h in sel}
-        end = {int(b[h]): h for h in sel}
-        if len(start) != sel.size or len(end) != sel.size:
-            raise InputError(_SPARSE + " (a boundary chain is not a simple cycle)")
-        for h in sel:
-            hn = start.get(int(b[h]))
-            hp = end.get(int(a[h]))
-            if hn is None or hp is None:
-                raise InputError(_SPARSE + " (a boundary chain is not closed)")
-            nxt[h] = b[hn]
-            prev[h] = a[hp]
-    return top, prev, nxt
+    return (top, *_chain_neighbours(a, b, top, px.shape[0]))
+
+
+def _chain_neighbours(
+    a: np.ndarray, b: np.ndarray, top: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Previous / next grain along the boundary chain of each hull edge a→b (vectorised)."""
+    h = a.shape[0]
+    ka = 2 * a + top
+    kb = 2 * b + top
+    if np.bincount(ka, minlength=2 * n).max(initial=0) > 1 or (
+        np.bincount(kb, minlength=2 * n).max(initial=0) > 1
+    ):
+        raise InputError(_SPARSE + " (a boundary chain is not a simple cycle)")
+    start = np.full(2 * n, -1, dtype=np.int64)
+    end = np.full(2 * n, -1, dtype=np.int64)
+    start[ka] = np.arange(h)
+    end[kb] = np.arange(h)
+    hn = start[kb]
+    hp = end[ka]
+    if h and (hn.min() < 0 or hp.min() < 0):
+        raise InputError(_SPARSE + " (a boundary chain is not closed)")
+    return a[hp], b[hn]
+
+
+def _synthetic(s4: float) -> tuple[np.ndarray, np.ndarray]:
+    """A quad that passes every test with margin (det = 1.5 h⁴, orientations h²)."""
+    h = s4**0.25
+    return np.array([0.0, h, 0.5 * h, 0.5 * h]), np.array([0.0, 0.0, h, -h])
+
+
+def _hull_blocks(
+    n: int, quad: np.ndarray, hull: np.ndarray, hull_prev: np.ndarray, hull_next: np.ndarray
+) -> np.ndarray:
+    """(4, 3H) boundary quads (b, a, a', v) for v = k, the previous and the next chain grain.
+
+    For a hull edge (a, b) (counter-clockwise in its pore (a, b, k)) and a' the mirror image
+    of a across its line, the circle through (b, a, a') is the circle centred on the line
+    through a and b; it must not contain k, the previous grain of the chain nor the next one.
+    """
+    a, b, k = quad[hull, 0], quad[hull, 1], quad[hull, 2]
+    m = n + 4 + np.arange(hull.shape[0], dtype=np.int64)
+    return np.concatenate([np.stack([b, a, m, v]) for v in (k, hull_prev, hull_next)], axis=1)
+
+
+def _edge_cols(n: int, quad: np.ndarray) -> np.ndarray:
+    """(4, E') quads of the given edges; hull edges get the synthetic quad."""
+    q = quad.T.copy()
+    hull = q[3] < 0
+    if hull.any():
+        q[:, hull] = np.arange(n, n + 4)[:, None]
+    return q
+
+
+def _offsets(inc_x: np.ndarray, q: np.ndarray, lx: float) -> np.ndarray:
+    xs = inc_x[q]
+    return lx * np.rint((xs[:1] - xs[1:]) / lx)
 
 
 def _make_inc(
@@ -262,7 +317,6 @@ def _make_inc(
     y_in: float,
     y_out: float,
     quad: np.ndarray,
-    interior: np.ndarray,
     hull: np.ndarray,
     hull_top: np.ndarray,
     hull_prev: np.ndarray,
@@ -270,63 +324,107 @@ def _make_inc(
     x: np.ndarray,
     s4: float,
 ) -> _IncState:
-    """Quads of the vectorised test: interior edges, then the boundary tests.
-
-    For a hull edge (a, b) (counter-clockwise in its pore (a, b, k)) and a' the mirror image
-    of a across its line, the circle through (b, a, a') is the circle centred on the line
-    through a and b; it must not contain k, the previous grain of the chain nor the next one.
-    """
+    """The cache of the vectorised test (edge quads, then the boundary tests)."""
     n = x.shape[0]
-    h = hull.shape[0]
-    qi = quad[interior].T
-    a, b, k = quad[hull, 0], quad[hull, 1], quad[hull, 2]
-    m = n + np.arange(h, dtype=np.int64)
-    blocks = [qi]
-    for v in (k, hull_prev, hull_next):
-        blocks.append(np.stack([b, a, m, v]))
-    qidx = np.ascontiguousarray(np.concatenate(blocks, axis=1))
-    src = np.concatenate([np.arange(n), a])
-    xs = x[src[qidx]]
-    off = np.ascontiguousarray(lx * np.rint((xs[:1] - xs[1:]) / lx))
-    m2l = 2.0 * np.where(hull_top, y_in, y_out)
-    col = np.full(quad.shape[0], -1, dtype=np.int64)
-    col[interior] = np.arange(interior.shape[0])
-    col[hull] = interior.shape[0] + np.arange(h)
+    syn_x, syn_y = _synthetic(s4)
+    a = quad[hull, 0]
+    qidx = np.ascontiguousarray(
+        np.concatenate([_edge_cols(n, quad), _hull_blocks(n, quad, hull, hull_prev, hull_next)], 1)
+    )
+    off = np.ascontiguousarray(_offsets(np.concatenate([x, syn_x, x[a]]), qidx, lx))
     return _IncState(
         qidx=qidx,
         off=off,
-        n_int=int(interior.shape[0]),
-        n_hull=int(h),
+        n_edges=int(quad.shape[0]),
+        n_hull=int(hull.shape[0]),
         msrc=a.copy(),
-        m2l=m2l,
+        m2l=2.0 * np.where(hull_top, y_in, y_out),
         s4=s4,
         ref_x=x.copy(),
-        col_of_edge=col,
+        syn_x=syn_x,
+        syn_y=syn_y,
     )
 
 
 def _patch_inc(
-    inc: _IncState, quad: np.ndarray, te: np.ndarray, x: np.ndarray, lx: float
+    inc: _IncState,
+    quad: np.ndarray,
+    te: np.ndarray,
+    x: np.ndarray,
+    lx: float,
+    hull: np.ndarray,
+    chains: tuple[np.ndarray, np.ndarray, np.ndarray, float, float] | None = None,
 ) -> tuple[_IncState, np.ndarray]:
-    """Copy of ``inc`` with the quads of the edges ``te`` refreshed; also their columns."""
-    cols = inc.col_of_edge[te]
-    qidx = inc.qidx.copy()
-    off = inc.off.copy()
-    inner = cols < inc.n_int
-    qidx[:, cols[inner]] = quad[te[inner]].T
-    qidx[3, cols[~inner]] = quad[te[~inner], 2]  # k of the hull edge's first test
+    """Copy of ``inc`` with the quads of the edges ``te`` refreshed, and the columns to re-test.
+
+    Without ``chains`` the hull is unchanged (only the pores of hull edges in ``te`` changed);
+    with ``chains = (hull_top, hull_prev, hull_next, y_in, y_out)`` the boundary blocks are
+    rebuilt for the new ``hull`` (the number of edges may have changed too).
+    """
     n = x.shape[0]
-    v = qidx[:, cols]
-    src = np.where(v >= n, inc.msrc[np.maximum(v - n, 0)], v)
-    xs = x[src]
-    off[:, cols] = lx * np.rint((xs[:1] - xs[1:]) / lx)
-    return replace(inc, qidx=qidx, off=off, ref_x=x.copy()), cols
+    e_old, e_new = inc.n_edges, quad.shape[0]
+    if chains is None and e_new == e_old:  # flips only: patch copies in place (common case)
+        qidx, off = inc.qidx.copy(), inc.off.copy()
+        ext_x = np.concatenate([x, inc.syn_x, x[inc.msrc]])
+        th = te[quad[te, 3] < 0]
+        cols_h = e_old + np.searchsorted(hull, th)
+        qidx[:, te] = _edge_cols(n, quad[te])
+        qidx[3, cols_h] = quad[th, 2]  # k of the hull edge's first test
+        cols = np.concatenate([te, cols_h])
+        off[:, cols] = _offsets(ext_x, qidx[:, cols], lx)
+        return replace(inc, qidx=qidx, off=off, ref_x=x.copy()), cols
+    qe = inc.qidx[:, :e_old]
+    oe = inc.off[:, :e_old]
+    if e_new != e_old:
+        qe = np.concatenate([qe, np.zeros((4, max(e_new - e_old, 0)), np.int64)], 1)[:, :e_new]
+        oe = np.concatenate([oe, np.zeros((3, max(e_new - e_old, 0)))], 1)[:, :e_new]
+    else:
+        qe, oe = qe.copy(), oe.copy()
+    if chains is None:
+        msrc, m2l = inc.msrc, inc.m2l
+        qh = inc.qidx[:, e_old:].copy()
+        oh = inc.off[:, e_old:]
+        h = inc.n_hull
+        ext_x = np.concatenate([x, inc.syn_x, x[msrc]])
+        th = te[quad[te, 3] < 0]
+        cols_h = e_new + np.searchsorted(hull, th)
+        if th.size:
+            qh[3, cols_h - e_new] = quad[th, 2]  # k of the hull edge's first test
+            oh = oh.copy()
+            oh[:, cols_h - e_new] = _offsets(ext_x, qh[:, cols_h - e_new], lx)
+    else:
+        top, prev, nxt, y_in, y_out = chains
+        msrc = quad[hull, 0]
+        m2l = 2.0 * np.where(top, y_in, y_out)
+        h = int(hull.shape[0])
+        ext_x = np.concatenate([x, inc.syn_x, x[msrc]])
+        qh = _hull_blocks(n, quad, hull, prev, nxt)
+        oh = _offsets(ext_x, qh, lx)
+        cols_h = e_new + np.arange(3 * h)
+    if te.size:
+        qe[:, te] = _edge_cols(n, quad[te])
+        oe[:, te] = _offsets(ext_x, qe[:, te], lx)
+    new = replace(
+        inc,
+        qidx=np.ascontiguousarray(np.concatenate([qe, qh], 1)),
+        off=np.ascontiguousarray(np.concatenate([oe, oh], 1)),
+        n_edges=int(e_new),
+        n_hull=h,
+        msrc=msrc,
+        m2l=m2l,
+        ref_x=x.copy(),
+    )
+    return new, np.concatenate([te, cols_h])
 
 
 def _certify_cols(px: np.ndarray, y: np.ndarray, inc: _IncState, cols: np.ndarray) -> bool:
-    """All the quads ``cols`` positive and passing the in-circle test."""
+    """All the quads ``cols`` positive and passing the in-circle test (the chain neighbours of
+    the boundary tests may lie on either side: their orientation is not a condition)."""
     det, o0, o1 = _quad_tests(px, y, replace(inc, qidx=inc.qidx[:, cols], off=inc.off[:, cols]))
-    return bool(o0.min() > 0.0 and o1.min() > 0.0 and det.min() >= -INCIRCLE_RTOL * inc.s4)
+    o1 = o1[cols < inc.n_edges + inc.n_hull]
+    return bool(
+        o0.min() > 0.0 and (o1.size == 0 or o1.min() > 0.0) and det.min() >= -INCIRCLE_RTOL * inc.s4
+    )
 
 
 def _with_inc(
@@ -349,8 +447,8 @@ def _lazy_inc(tri: PeriodicTriangulation, x: np.ndarray) -> _IncState | None:
         return None
     s4 = (tri.lx * (tri.y_in - tri.y_out) / x.shape[0]) ** 2
     return _make_inc(
-        tri.lx, tri.y_in, tri.y_out, np.asarray(tri.edge_quad), np.asarray(tri.interior),
-        np.asarray(tri.hull), np.asarray(tri.hull_top, dtype=bool), np.asarray(tri.hull_prev),
+        tri.lx, tri.y_in, tri.y_out, np.asarray(tri.edge_quad), np.asarray(tri.hull),
+        np.asarray(tri.hull_top, dtype=bool), np.asarray(tri.hull_prev),
         np.asarray(tri.hull_next), x, s4,
     )  # fmt: skip
 
@@ -377,7 +475,7 @@ def _assemble(
     edge_dx = x[edges[:, 1]] + edge_shift * lx - x[edges[:, 0]]
     inc = None
     if edge_dx.size and np.abs(edge_dx).max() < MAX_EDGE_DX_FRACTION * lx:
-        inc = _make_inc(lx, y_in, y_out, quad, interior, hull, top, prev, nxt, x, s4)
+        inc = _make_inc(lx, y_in, y_out, quad, hull, top, prev, nxt, x, s4)
     tri = PeriodicTriangulation(
         lx=float(lx),
         triangles=tris,
@@ -532,8 +630,8 @@ def _quad_tests(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-circle determinant (< 0: vertex 3 inside the circle of the counter-clockwise
     vertices 0, 1, 2) and the orientations of (0, 1, 2) and of (1, 0, 3), for every quad."""
-    pxe = np.concatenate((px, px[inc.msrc]))
-    ye = np.concatenate((y, inc.m2l - y[inc.msrc]))
+    pxe = np.concatenate((px, inc.syn_x, px[inc.msrc]))
+    ye = np.concatenate((y, inc.syn_y, inc.m2l - y[inc.msrc]))
     qa, qb, qc, qd = inc.qidx
     ob, oc, od = inc.off
     xa = pxe[qa]
@@ -573,30 +671,53 @@ def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: list) -> float:
 
 _EMPTY = np.zeros(0, dtype=np.int64)
 
-#: fallbacks of :func:`repair` to the full triangulation, by reason (diagnostics)
+#: number of :func:`repair` calls that fell back to :func:`triangulate`, by reason (process-wide
+#: diagnostics; ``FALLBACK_COUNTS.clear()`` resets). Reasons: ``"line"`` (a grain on or beyond
+#: a line), ``"no_cache"`` (minimum-image limit), ``"boundary_inverted"`` (a boundary pore
+#: inverted other than by its third vertex crossing the boundary edge, or a chain stopped
+#: being x-monotone), ``"inverted"`` (a pore stays inverted), ``"nonlocal"`` (a boundary
+#: change that is not a single insertion/removal, e.g. a chain that would visit a grain
+#: twice), ``"max_ops"``, ``"certify"`` (the result failed its final check), ``"edge_dx"`` (an
+#: edge spans lx/4 or more in x).
 FALLBACK_COUNTS: dict[str, int] = {}
 
 
-def _fallback(p: np.ndarray, tri: PeriodicTriangulation, reason: str):
+def _fallback(
+    p: np.ndarray, tri: PeriodicTriangulation, reason: str
+) -> tuple[PeriodicTriangulation, int]:
     FALLBACK_COUNTS[reason] = FALLBACK_COUNTS.get(reason, 0) + 1
     return triangulate(p, tri.lx, tri.y_in, tri.y_out), REPAIR_FALLBACK
 
 
-def _certify(px: np.ndarray, y: np.ndarray, inc: _IncState) -> tuple[bool, np.ndarray, np.ndarray]:
-    """(boundary valid and unchanged, failing in-circle quads, inverted interior quads).
+def _certify(
+    px: np.ndarray, y: np.ndarray, inc: _IncState
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(chains x-monotone, failing interior edges, inverted interior quads' edges, failing
+    hull edges, hull edges whose pore is inverted).
 
-    Quad indices refer to the interior edges (``tri.interior``).
+    Interior results are edge indices; hull results are positions in ``tri.hull`` (a hull
+    edge fails when its pore's third vertex or a chain neighbour is inside the circle centred
+    on its line).
     """
     det, o0, o1 = _quad_tests(px, y, inc)
-    ni, m = inc.n_int, inc.n_int + inc.n_hull
+    ne, h = inc.n_edges, inc.n_hull
     tol = -INCIRCLE_RTOL * inc.s4
-    if inc.n_hull and (o0[ni:m].min() <= 0.0 or o1[ni:m].min() <= 0.0 or det[ni:].min() < tol):
-        return False, _EMPTY, _EMPTY
-    di = det[:ni]
+    bad_h = inv_h = _EMPTY
+    if h:
+        if o0[ne : ne + h].min() <= 0.0:
+            return False, _EMPTY, _EMPTY, _EMPTY, _EMPTY
+        ok = o1[ne : ne + h]
+        if ok.min() <= 0.0:
+            inv_h = np.flatnonzero(ok <= 0.0)
+        dh = det[ne:]
+        if dh.min() < tol:
+            bad_h = np.unique(np.flatnonzero(dh < tol) % h)
+    di = det[:ne]
     bad = np.flatnonzero(di < tol) if di.min() < tol else _EMPTY
-    if o0[:ni].min() <= 0.0 or o1[:ni].min() <= 0.0:
-        return True, bad, np.flatnonzero((o0[:ni] <= 0.0) | (o1[:ni] <= 0.0))
-    return True, bad, _EMPTY
+    if o0[:ne].min() <= 0.0 or o1[:ne].min() <= 0.0:
+        inv = np.flatnonzero((o0[:ne] <= 0.0) | (o1[:ne] <= 0.0))
+        return True, bad, inv, bad_h, inv_h
+    return True, bad, _EMPTY, bad_h, inv_h
 
 
 def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int) -> float:
@@ -608,8 +729,35 @@ def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int
     return bx * (y.item(c) - ya) - (y.item(b) - ya) * cx
 
 
+def _hull_det(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, y2: float, v: int) -> float:
+    """In-circle determinant of grain v against the circle through b, a and a's mirror image
+    (y → y2 − y), i.e. the circle centred on the line through a and b (< 0: v inside).
+
+    The same quad (b, a, a', v) and formula as the boundary columns of :func:`_quad_tests`.
+    """
+    x0, y0 = px.item(b), y.item(b)
+    bx = px.item(a) - x0
+    bx -= lx * round(bx / lx)
+    ya = y.item(a)
+    by = ya - y0
+    cx = bx
+    cy = y2 - ya - y0
+    dx = px.item(v) - x0
+    dx -= lx * round(dx / lx)
+    dy = y.item(v) - y0
+    o0 = bx * cy - by * cx
+    o1 = dx * by - dy * bx
+    e2 = cx * dy - cy * dx
+    return (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * o1 + (dx * dx + dy * dy) * o0
+
+
 class _Flipper:
-    """Edge flips on copies of the triangulation arrays (the rare path of :func:`repair`)."""
+    """Local changes on copies of the triangulation arrays (the rare path of :func:`repair`):
+    edge flips, and insertion / removal of a grain in a boundary chain.
+
+    A boundary change frees or takes one pore and one edge; freed rows are reused by later
+    changes, and :meth:`compact` finally moves the last rows into the remaining holes.
+    """
 
     def __init__(self, tri: PeriodicTriangulation) -> None:
         self.tris = tri.triangles.copy()
@@ -620,7 +768,13 @@ class _Flipper:
         self.count = 0
         self.touched_edges: set[int] = set()
         self.touched_tris: set[int] = set()
+        self._tri = tri
+        self.chains_built = False
+        self.boundary_ops = 0
+        self.free_t: set[int] = set()
+        self.free_e: set[int] = set()
 
+    # -- interior edges ---------------------------------------------------------------------
     def flip(self, e: int) -> tuple[int, int, int, int]:
         """Flip interior edge e; return the four edges around the new quad."""
         tris, tri_edges, edge_tri, quad = self.tris, self.tri_edges, self.edge_tri, self.quad
@@ -667,6 +821,145 @@ class _Flipper:
         self.touched_tris.update((t0, t1))
         return e_ad, e_bc, e_ca, e_db
 
+    # -- boundary chains --------------------------------------------------------------------
+    def build_chains(self) -> None:
+        """Chain maps: ``start[(g, top)]`` / ``end[(g, top)]`` the hull edge leaving / entering
+        grain g along the top (True) or bottom chain, ``top[e]`` the chain of hull edge e."""
+        tri = self._tri
+        a = self.quad[tri.hull, 0].tolist()
+        b = self.quad[tri.hull, 1].tolist()
+        flags = np.asarray(tri.hull_top, dtype=bool).tolist()
+        hull = tri.hull.tolist()
+        self.top = dict(zip(hull, flags, strict=True))
+        self.start = {(g, f): e for g, f, e in zip(a, flags, hull, strict=True)}
+        self.end = {(g, f): e for g, f, e in zip(b, flags, hull, strict=True)}
+        self.chains_built = True
+
+    def neighbours(self, e: int) -> tuple[int, int]:
+        """Previous grain before a and next grain after b along the chain of hull edge (a, b)."""
+        a, b = self.quad[e, :2].tolist()
+        f = self.top[e]
+        return int(self.quad[self.end[(a, f)], 0]), int(self.quad[self.start[(b, f)], 1])
+
+    def insert(self, e: int) -> list[int] | None:
+        """Hull edge e = (a, b) with pore (a, b, k): k joins the chain between a and b (the
+        pore is deleted, its edges (a, k), (k, b) become hull edges). None if not local."""
+        tris, tri_edges, edge_tri, quad = self.tris, self.tri_edges, self.edge_tri, self.quad
+        a, b, k = quad[e, :3].tolist()
+        f = self.top[e]
+        if (k, f) in self.start or (k, f) in self.end:
+            return None  # k is already on this chain: it would visit k twice
+        t = int(edge_tri[e, 0])
+        row = tris[t].tolist()
+        te = tri_edges[t].tolist()
+        e_bk = te[row.index(a)]
+        e_ka = te[row.index(b)]
+        if edge_tri[e_bk, 1] < 0 or edge_tri[e_ka, 1] < 0:
+            return None  # the pore has two boundary edges: a spike, not a local change
+        for g in (e_bk, e_ka):
+            if edge_tri[g, 0] == t:
+                q = quad[g].tolist()
+                edge_tri[g] = (edge_tri[g, 1], -1)
+                quad[g] = (q[1], q[0], q[3], -1)
+            else:
+                edge_tri[g, 1] = -1
+                quad[g, 3] = -1
+        # chain a -> k -> b: (a, k) is e_ka, (k, b) is e_bk
+        del self.top[e]
+        self.top[e_ka] = self.top[e_bk] = f
+        self.start[(a, f)] = e_ka
+        self.end[(k, f)] = e_ka
+        self.start[(k, f)] = e_bk
+        self.end[(b, f)] = e_bk
+        self.free_t.add(t)
+        self.free_e.add(e)
+        self.touched_tris.discard(t)
+        self.touched_edges.discard(e)
+        self.touched_edges.update((e_bk, e_ka))
+        self.boundary_ops += 1
+        return [e_ka, e_bk, self.end[(a, f)], self.start[(b, f)]]
+
+    def remove(self, e1: int, e2: int, px: np.ndarray, y: np.ndarray, lx: float) -> list | None:
+        """Consecutive hull edges e1 = (p, a), e2 = (a, b): a leaves the chain (a new pore
+        (p, b, a) and a new hull edge (p, b)). None if not local."""
+        p, a = self.quad[e1, :2].tolist()
+        b = int(self.quad[e2, 1])
+        f = self.top[e1]
+        if p == b or _orient_one(px, y, lx, p, b, a) <= 0.0:
+            return None
+        i, j = min(p, b), max(p, b)
+        same = np.flatnonzero((self.edges[:, 0] == i) & (self.edges[:, 1] == j)).tolist()
+        if not self.free_e.issuperset(same):
+            return None  # p and b are already neighbours
+        tn = self._take("t")
+        en = self._take("e")
+        self.tris[tn] = (p, b, a)
+        self.tri_edges[tn] = (e2, e1, en)
+        self.edges[en] = (i, j)
+        self.edge_tri[en] = (tn, -1)
+        self.quad[en] = (p, b, a, -1)
+        self.edge_tri[e1, 1] = tn
+        self.quad[e1, 3] = b
+        self.edge_tri[e2, 1] = tn
+        self.quad[e2, 3] = p
+        del self.top[e1], self.top[e2], self.start[(a, f)], self.end[(a, f)]
+        self.top[en] = f
+        self.start[(p, f)] = en
+        self.end[(b, f)] = en
+        self.touched_tris.add(tn)
+        self.touched_edges.update((en, e1, e2))
+        self.boundary_ops += 1
+        return [en, e1, e2, self.end[(p, f)], self.start[(b, f)]]
+
+    def _take(self, kind: str) -> int:
+        """A free row (triangle or edge), else a new one appended."""
+        free = self.free_t if kind == "t" else self.free_e
+        if free:
+            return free.pop()
+        if kind == "t":
+            self.tris = np.vstack([self.tris, np.zeros((1, 3), np.int64)])
+            self.tri_edges = np.vstack([self.tri_edges, np.zeros((1, 3), np.int64)])
+            return self.tris.shape[0] - 1
+        self.edges = np.vstack([self.edges, np.zeros((1, 2), np.int64)])
+        self.edge_tri = np.vstack([self.edge_tri, np.zeros((1, 2), np.int64)])
+        self.quad = np.vstack([self.quad, np.zeros((1, 4), np.int64)])
+        return self.edges.shape[0] - 1
+
+    def compact(self) -> None:
+        """Move the last rows into the free ones (updating the references) and truncate."""
+        nt = self.tris.shape[0] - len(self.free_t)
+        holes = sorted(h for h in self.free_t if h < nt)
+        movers = [t for t in range(nt, self.tris.shape[0]) if t not in self.free_t]
+        for h, s in zip(holes, movers, strict=True):
+            self.tris[h] = self.tris[s]
+            self.tri_edges[h] = self.tri_edges[s]
+            for e in self.tri_edges[h].tolist():
+                self.edge_tri[e, self.edge_tri[e].tolist().index(s)] = h
+            self.touched_tris.discard(s)
+            self.touched_tris.add(h)
+        self.tris = self.tris[:nt]
+        self.tri_edges = self.tri_edges[:nt]
+        self.touched_tris = {t for t in self.touched_tris if t < nt}
+        ne = self.edges.shape[0] - len(self.free_e)
+        holes = sorted(h for h in self.free_e if h < ne)
+        movers = [e for e in range(ne, self.edges.shape[0]) if e not in self.free_e]
+        for h, s in zip(holes, movers, strict=True):
+            self.edges[h] = self.edges[s]
+            self.edge_tri[h] = self.edge_tri[s]
+            self.quad[h] = self.quad[s]
+            for t in self.edge_tri[h].tolist():
+                if t >= 0:
+                    self.tri_edges[t, self.tri_edges[t].tolist().index(s)] = h
+            if s in self.top:
+                self.top[h] = self.top.pop(s)
+            self.touched_edges.discard(s)
+            self.touched_edges.add(h)
+        self.edges = self.edges[:ne]
+        self.edge_tri = self.edge_tri[:ne]
+        self.quad = self.quad[:ne]
+        self.touched_edges = {e for e in self.touched_edges if e < ne}
+        self.free_t, self.free_e = set(), set()
+
 
 def repair(
     tri: PeriodicTriangulation,
@@ -677,18 +970,28 @@ def repair(
     """Restore the Delaunay property of ``tri`` after the grains moved to ``positions`` (m).
 
     Keeps the topology of ``tri``: first an inverted pore whose vertex crossed an edge is
-    untangled by flipping that edge, then the interior edges failing the in-circle test are
-    flipped (Lawson), updating the arrays locally, and every changed quad is re-tested. Falls
-    back to :func:`triangulate` (same lines) when a pore stays inverted, a boundary pore
-    inverts, a grain reaches a line, a boundary chain changed (a hull edge fails its test
-    against the mirror images, see the module docstring), an edge spans lx/4 or more in x
-    (minimum-image limit, e.g. nx ≲ 5), or the flips do not end in a valid Delaunay
-    triangulation. Every fallback result is the exact reference triangulation.
+    untangled by flipping that edge, then every edge failing its local Delaunay test is fixed
+    locally (Lawson), updating the arrays and re-testing the changed neighbourhood:
 
-    Returns ``(tri, n)``: ``n >= 0`` flips were performed, or ``n == REPAIR_FALLBACK`` (−1)
-    when the full triangulation was used (count these to report fallbacks). When nothing
-    needs flipping the cost is one vectorised in-circle/orientation test over the interior
-    and hull edges (no Python loop).
+    * an interior edge failing the in-circle test is flipped;
+    * a boundary edge (a, b) whose pore's third vertex k is inside the circle centred on the
+      line through a and b: k joins the boundary chain between a and b (the pore is removed);
+    * a boundary edge whose chain neighbour is inside that circle: the grain between them
+      leaves the chain (a pore is added under the new boundary edge);
+    * a boundary pore (a, b, k) inverted because k crossed (a, b) towards the line: k joins
+      the chain first (then everything is re-tested once more).
+
+    Falls back to :func:`triangulate` (same lines) when a pore stays inverted, a boundary pore
+    inverts otherwise or a chain stops being x-monotone, a grain reaches a line, a boundary change is not one of the local ones above, an
+    edge spans lx/4 or more in x (minimum-image limit, e.g. nx ≲ 5), or the result fails the
+    final check (every changed local Delaunay condition and orientation, see the module
+    docstring). Every fallback result is the exact reference triangulation;
+    ``FALLBACK_COUNTS`` counts them by reason.
+
+    Returns ``(tri, n)``: ``n >= 0`` local changes (flips and boundary changes) were made, or
+    ``n == REPAIR_FALLBACK`` (−1) when the full triangulation was used (count these to report
+    fallbacks). When nothing needs changing the cost is one vectorised in-circle/orientation
+    test over the interior and hull edges (no Python loop).
 
     ``y_in`` / ``y_out`` (m) move the inlet / outlet lines (default: keep ``tri``'s).
     """
@@ -700,7 +1003,6 @@ def repair(
         if inc0 is not None:
             inc0 = replace(inc0, m2l=2.0 * np.where(tri.hull_top, yi, yo))
         tri = _with_inc(tri, inc0, y_in=yi, y_out=yo)
-    lx = tri.lx
     if p.ndim != 2 or p.shape[1] != 2:
         raise InputError(f"positions must have shape (N, 2), got {p.shape}")
     inc = tri._inc
@@ -708,27 +1010,56 @@ def repair(
         raise InputError(
             f"positions have shape {p.shape}, the triangulation has {inc.ref_x.shape[0]} grains"
         )
+    if p.shape[0] > 0 and (p[:, 1].max() >= tri.y_in or p[:, 1].min() <= tri.y_out):
+        return _fallback(p, tri, "line")
+    return _repair(tri, p, second_pass=False)
+
+
+def _repair(
+    tri: PeriodicTriangulation, p: np.ndarray, second_pass: bool
+) -> tuple[PeriodicTriangulation, int]:
+    """:func:`repair` after the input checks (``second_pass``: after boundary insertions)."""
+    lx = tri.lx
+    inc = tri._inc
     x = p[:, 0]
     y = p[:, 1]
-    if y.max() >= tri.y_in or y.min() <= tri.y_out:
-        return _fallback(p, tri, "line")
     px = x + TIE_BREAK_SHEAR * y
     if inc is None:
         inc = _lazy_inc(tri, x)
         if inc is None:
-            return _fallback(p, tri, "lazy")
+            return _fallback(p, tri, "no_cache")
         wrapped = True  # the reference x is unknown: recompute the shifts by minimum image
     else:
         wrapped = bool(np.abs(x - inc.ref_x).max() > 0.5 * lx)
         if wrapped:
             inc = _make_inc(
-                lx, tri.y_in, tri.y_out, tri.edge_quad, tri.interior, tri.hull, tri.hull_top,
+                lx, tri.y_in, tri.y_out, tri.edge_quad, tri.hull, tri.hull_top,
                 tri.hull_prev, tri.hull_next, x, inc.s4,
             )  # fmt: skip
-    ok, bad_q, inv_q = _certify(px, y, inc)
+    ok, bad_q, inv_q, bad_h, inv_h = _certify(px, y, inc)
     if not ok:
-        return _fallback(p, tri, "boundary")
-    if bad_q.size == 0 and inv_q.size == 0:
+        return _fallback(p, tri, "boundary_inverted")
+    tol = -INCIRCLE_RTOL * inc.s4
+    y2 = (2.0 * tri.y_out, 2.0 * tri.y_in)  # indexed by the top flag
+    if inv_h.size:
+        # a boundary pore (a, b, k) inverted: k crossed its boundary edge towards the line, so
+        # it joins the chain there (the pore goes); then everything is re-tested
+        if second_pass:
+            return _fallback(p, tri, "boundary_inverted")
+        fl = _Flipper(tri)
+        fl.build_chains()
+        for e in tri.hull[inv_h].tolist():
+            a, b, k = fl.quad[e, :3].tolist()
+            if e in fl.free_e or _hull_det(px, y, lx, a, b, y2[fl.top[e]], k) >= tol:
+                return _fallback(p, tri, "boundary_inverted")
+            if fl.insert(e) is None:
+                return _fallback(p, tri, "nonlocal")
+        res = _finish(tri, fl, inc, p, px, wrapped, certify=False)
+        if isinstance(res, str):
+            return _fallback(p, tri, res)
+        new, n = _repair(res, p, second_pass=True)
+        return new, (n if n == REPAIR_FALLBACK else n + fl.boundary_ops)
+    if bad_q.size == 0 and inv_q.size == 0 and bad_h.size == 0:
         if wrapped:
             shifts = _min_image_shifts(x, lx, tri.triangles)
             tris, shifts, tri_edges = _canonical_rotation(tri.triangles, shifts, tri.tri_edges)
@@ -743,69 +1074,135 @@ def repair(
             return new, 0
         return _with_inc(tri, replace(inc, ref_x=x.copy())), 0
 
-    # ---- rare path: flips on copies of the arrays, updated locally
+    # ---- rare path: local changes on copies of the arrays
     fl = _Flipper(tri)
-    tol = -INCIRCLE_RTOL * inc.s4
-    pxl, yl = px, y
-    max_flips = 10 * fl.edges.shape[0] + 100
+    max_ops = 10 * fl.edges.shape[0] + 100
     # 1. untangle: an inverted pore whose vertex crossed an edge into the neighbouring pore is
     #    fixed by flipping that edge (both new pores positive)
-    queue = [int(e) for e in tri.interior[inv_q]]
+    queue = inv_q.tolist()
     while queue:
         e = queue.pop()
         if fl.edge_tri[e, 1] < 0:
             continue
         a, b, c, d = fl.quad[e].tolist()
-        bad_now = _orient_one(pxl, yl, lx, a, b, c) <= 0 or _orient_one(pxl, yl, lx, b, a, d) <= 0
+        bad_now = _orient_one(px, y, lx, a, b, c) <= 0 or _orient_one(px, y, lx, b, a, d) <= 0
         if not bad_now:
             continue
-        if _orient_one(pxl, yl, lx, a, d, c) > 0 and _orient_one(pxl, yl, lx, d, b, c) > 0:
+        if _orient_one(px, y, lx, a, d, c) > 0 and _orient_one(px, y, lx, d, b, c) > 0:
             queue.extend(fl.flip(e))
-            if fl.count > max_flips:
-                return _fallback(p, tri, "maxflips_untangle")
+            if fl.count > max_ops:
+                return _fallback(p, tri, "max_ops")
     if inv_q.size:
         inc = _make_inc(
-            lx, tri.y_in, tri.y_out, fl.quad, tri.interior, tri.hull, tri.hull_top,
+            lx, tri.y_in, tri.y_out, fl.quad, tri.hull, tri.hull_top,
             tri.hull_prev, tri.hull_next, x, inc.s4,
         )  # fmt: skip
-        ok, bad_q, inv_q = _certify(px, y, inc)
-        if not ok or inv_q.size:
+        ok, bad_q, inv_q, bad_h, inv_h = _certify(px, y, inc)
+        if not ok or inv_h.size:
+            return _fallback(p, tri, "boundary_inverted")
+        if inv_q.size:
             return _fallback(p, tri, "inverted")
-    # 2. Lawson flips of the edges failing the in-circle test
-    stack = [int(e) for e in tri.interior[bad_q]]
+    # 2. Lawson: fix every edge failing its local Delaunay test, re-test the neighbourhood
+    stack = bad_q.tolist() + tri.hull[bad_h].tolist()
     while stack:
         e = stack.pop()
-        if fl.edge_tri[e, 1] < 0 or _incircle_one(pxl, yl, lx, fl.quad[e].tolist()) >= tol:
+        if e in fl.free_e:
             continue
-        stack.extend(fl.flip(e))
-        if fl.count > max_flips:
-            return _fallback(p, tri, "maxflips")
+        if fl.edge_tri[e, 1] >= 0:
+            if _incircle_one(px, y, lx, fl.quad[e].tolist()) >= tol:
+                continue
+            stack.extend(fl.flip(e))
+        else:
+            if not fl.chains_built:
+                fl.build_chains()
+            a, b, k = fl.quad[e, :3].tolist()
+            f = fl.top[e]
+            if _hull_det(px, y, lx, a, b, y2[f], k) < tol:
+                todo = fl.insert(e)
+            else:
+                pv, nx = fl.neighbours(e)
+                if _hull_det(px, y, lx, a, b, y2[f], pv) < tol:
+                    todo = fl.remove(fl.end[(a, f)], e, px, y, lx)
+                elif _hull_det(px, y, lx, a, b, y2[f], nx) < tol:
+                    todo = fl.remove(e, fl.start[(b, f)], px, y, lx)
+                else:
+                    continue
+            if todo is None:
+                return _fallback(p, tri, "nonlocal")
+            stack.extend(todo)
+        if fl.count + fl.boundary_ops > max_ops:
+            return _fallback(p, tri, "max_ops")
+    n_changes = fl.count + fl.boundary_ops
 
-    # 3. re-test only the quads that changed (the others passed above, same positions)
+    res = _finish(tri, fl, inc, p, px, wrapped, certify=True)
+    if isinstance(res, str):
+        return _fallback(p, tri, res)
+    return res, n_changes
+
+
+def _finish(
+    tri: PeriodicTriangulation,
+    fl: _Flipper,
+    inc: _IncState,
+    p: np.ndarray,
+    px: np.ndarray,
+    wrapped: bool,
+    certify: bool,
+) -> PeriodicTriangulation | str:
+    """The triangulation after the local changes of ``fl`` (or the reason to fall back).
+
+    Compacts the arrays after boundary changes, recomputes the chains, the shifts of the
+    changed pores and edges and the test cache, and (``certify``) re-tests only the quads that
+    changed: the others passed before, at the same positions.
+    """
+    lx = tri.lx
+    x, y = p[:, 0], p[:, 1]
+    changes = {}
+    if fl.boundary_ops:
+        fl.compact()
+        nt, ne = fl.tris.shape[0], fl.edges.shape[0]
+        if x.shape[0] - ne + nt != 0:
+            return "certify"
+        hull = np.flatnonzero(fl.edge_tri[:, 1] < 0)
+        top = np.array([fl.top[e] for e in hull.tolist()], dtype=bool)
+        try:
+            prev, nxt = _chain_neighbours(fl.quad[hull, 0], fl.quad[hull, 1], top, x.shape[0])
+        except InputError:
+            return "nonlocal"
+        chains = (top, prev, nxt, tri.y_in, tri.y_out)
+        changes.update(
+            interior=np.flatnonzero(fl.edge_tri[:, 1] >= 0),
+            hull=hull,
+            hull_top=top,
+            hull_prev=prev,
+            hull_next=nxt,
+        )
+    else:
+        hull, chains = tri.hull, None
     te = np.fromiter(fl.touched_edges, dtype=np.int64)
     tt = np.fromiter(fl.touched_tris, dtype=np.int64)
-    inc, cols = _patch_inc(inc, fl.quad, te, x, lx)
-    if cols.size and not _certify_cols(px, y, inc, cols):
-        return _fallback(p, tri, "certify_cols")
+    inc, cols = _patch_inc(inc, fl.quad, te, x, lx, hull, chains)
+    if certify and cols.size and not _certify_cols(px, y, inc, cols):
+        return "certify"
     ee = fl.edges[te]
     new_dx = x[ee[:, 1]] - x[ee[:, 0]]
     new_dx -= lx * np.rint(new_dx / lx)
     if te.size and np.abs(new_dx).max() >= MAX_EDGE_DX_FRACTION * lx:
-        return _fallback(p, tri, "edge_dx")
+        return "edge_dx"
     tris, tri_edges = fl.tris, fl.tri_edges
     if wrapped:
         shifts = _min_image_shifts(x, lx, tris)
         tris, shifts, tri_edges = _canonical_rotation(tris, shifts, tri_edges)
         edge_shift = _edge_shift_from(x, lx, fl.edges)
     else:
-        shifts = tri.shifts.copy()
+        shifts = _resized(tri.shifts, tris.shape[0])
         sub_t, sub_s, sub_e = _canonical_rotation(
             tris[tt], _min_image_shifts(x, lx, tris[tt]), tri_edges[tt]
         )
         tris[tt], shifts[tt], tri_edges[tt] = sub_t, sub_s, sub_e
-        edge_shift = tri.edge_shift.copy()
+        edge_shift = _resized(tri.edge_shift, fl.edges.shape[0])
         edge_shift[te] = _edge_shift_from(x, lx, fl.edges[te])
-    new = _with_inc(
+    return _with_inc(
         tri,
         inc,
         triangles=tris,
@@ -815,8 +1212,15 @@ def repair(
         edge_shift=edge_shift,
         edge_triangles=fl.edge_tri,
         edge_quad=fl.quad,
+        **changes,
     )
-    return new, fl.count
+
+
+def _resized(a: np.ndarray, n: int) -> np.ndarray:
+    """Copy of ``a`` with n rows (truncated, or padded with zeros; the caller fills them)."""
+    if a.shape[0] >= n:
+        return a[:n].copy()
+    return np.concatenate([a, np.zeros((n - a.shape[0],) + a.shape[1:], dtype=a.dtype)])
 
 
 def topology_key(tri: PeriodicTriangulation) -> frozenset:
@@ -833,6 +1237,7 @@ def topology_key(tri: PeriodicTriangulation) -> frozenset:
 __all__ = [
     "INCIRCLE_RTOL",
     "MAX_EDGE_DX_FRACTION",
+    "FALLBACK_COUNTS",
     "REPAIR_FALLBACK",
     "TIE_BREAK_SHEAR",
     "PeriodicTriangulation",

@@ -11,6 +11,7 @@ from porenet.errors import InputError
 from porenet.lattice import regularized_random_network
 from porenet.params import NetworkParams
 from porenet.triangulation import (
+    FALLBACK_COUNTS,
     REPAIR_FALLBACK,
     PeriodicTriangulation,
     repair,
@@ -255,14 +256,148 @@ def test_repair_equals_full_over_a_long_run():
 
 
 def test_repair_with_large_steps_falls_back_and_stays_correct():
-    flips, fallbacks = random_run(seed=2, steps=60, amplitude=0.05)
+    FALLBACK_COUNTS.clear()
+    flips, fallbacks = random_run(seed=2, steps=60, amplitude=0.1)
     assert fallbacks > 0 and flips > 0
+    assert sum(FALLBACK_COUNTS.values()) == fallbacks  # every fallback is counted, by reason
 
 
 @settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000))
 def test_repair_equals_full_random_seeds(seed):
     random_run(seed=seed, steps=60, amplitude=0.02, nx=8)
+
+
+def from_fields(tri: PeriodicTriangulation) -> PeriodicTriangulation:
+    """Rebuilt from its dataclass fields, as a checkpoint does (no incremental cache)."""
+    import dataclasses
+
+    return PeriodicTriangulation(
+        **{f.name: np.array(getattr(tri, f.name)) for f in dataclasses.fields(tri)}
+    )
+
+
+def resting_run(
+    seed: int, steps: int, nx: int = 10, porosity: float = 0.71, drift: float = 0.01
+) -> dict:
+    """Grains pushed onto the walls y = y_out + d/2 and y = y_in − d/2 (clamped there exactly,
+    as the contact step does, so many are collinear on a wall) and sliding along them, with
+    random jitter; repair must equal triangulate at every step."""
+    pos, lx, ly = rrn(nx, nx, seed=seed, porosity=porosity)
+    l0 = lx / nx
+    rng = np.random.default_rng(seed + 2000)
+    lo, hi = 0.5 * D, ly - 0.5 * D
+    tri = triangulate(pos, lx, ly, 0.0)
+    # the outer rows move to their wall (the lower 30 % sinks, the upper 30 % rises), each
+    # grain at its own speed so that the rows mix there; every 80 steps they turn back
+    y = pos[:, 1] / ly
+    side = ((y > 0.7).astype(float) - (y < 0.3)) * rng.uniform(0.3, 2.0, pos.shape[0])
+    stats = {"changes": 0, "fallbacks": 0, "hull_changes": 0, "on_walls": 0}
+    hull_before = edge_key_hull(tri)
+    for step in range(steps):
+        dpos = rng.normal(0.0, 0.3 * drift * l0, pos.shape)
+        dpos[:, 1] += side * drift * l0
+        on_wall = (pos[:, 1] == lo) | (pos[:, 1] == hi)
+        dpos[on_wall, 0] += drift * l0 * np.sign(np.sin(step / 25.0))  # slide along the wall
+        pos = pos + dpos
+        pos[:, 0] = np.mod(pos[:, 0], lx)
+        pos[:, 1] = np.clip(pos[:, 1], lo, hi)
+        if step % 80 == 79:
+            side = -side  # and back, so that grains also leave the walls
+        if step % 50 == 25:
+            tri = from_fields(tri)  # checkpoint round trip
+        tri, n = repair(tri, pos)
+        ref = triangulate(pos, lx, ly, 0.0)
+        assert topology_key(tri) == topology_key(ref), f"step {step}"
+        assert edge_key(tri) == edge_key(ref), f"step {step}"
+        hull_now = edge_key_hull(tri)
+        assert hull_now == edge_key_hull(ref)
+        stats["hull_changes"] += len(hull_now ^ hull_before)
+        hull_before = hull_now
+        if n == REPAIR_FALLBACK:
+            stats["fallbacks"] += 1
+        else:
+            stats["changes"] += n
+        stats["on_walls"] = max(
+            stats["on_walls"], int(((pos[:, 1] == lo) | (pos[:, 1] == hi)).sum())
+        )
+    check_invariants(tri, pos)
+    brute_force_empty_circles(tri, pos)
+    return stats
+
+
+def edge_key_hull(tri: PeriodicTriangulation) -> set:
+    h = tri.hull
+    return set(
+        zip(tri.edges[h, 0].tolist(), tri.edges[h, 1].tolist(), tri.hull_top.tolist(), strict=True)
+    )
+
+
+@pytest.mark.parametrize("porosity", [0.57, 0.71])
+def test_repair_with_grains_resting_on_the_walls(porosity):
+    """Boundary chains change every few steps (grains reaching, sliding along and leaving the
+    walls): handled locally, identical to the full triangulation, without fallbacks."""
+    stats = resting_run(seed=4, steps=320, nx=12, porosity=porosity)
+    assert stats["on_walls"] >= 20  # many grains exactly on a wall at once (collinear)
+    assert stats["hull_changes"] >= 100  # the chains did change, often
+    assert stats["fallbacks"] == 0
+
+
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), drift=st.sampled_from([0.005, 0.02, 0.05]))
+def test_repair_with_grains_on_the_walls_random_seeds(seed, drift):
+    resting_run(seed=seed, steps=100, nx=8, drift=drift)
+
+
+@pytest.mark.parametrize("top", [False, True])
+def test_grain_jumping_across_a_boundary_edge_joins_the_chain(top):
+    """A boundary pore inverted by its third vertex crossing the boundary edge (a large step):
+    the grain joins the chain locally, without a fallback."""
+    pos, lx, ly = rrn(12, 12, seed=6)
+    tri = triangulate(pos, lx, ly, 0.0)
+    fails = 0
+    for h in tri.hull[tri.hull_top == top][:4]:
+        a, b, k = tri.edge_quad[h, :3]
+        moved = pos.copy()
+        xb = pos[a, 0] + np.remainder(pos[b, 0] - pos[a, 0] + 0.5 * lx, lx) - 0.5 * lx
+        ya, yb = pos[a, 1], pos[b, 1]
+        y_edge = 0.5 * (ya + yb)
+        wall = ly - 0.5 * D if top else 0.5 * D
+        moved[k] = (np.mod(0.5 * (pos[a, 0] + xb), lx), 0.5 * (y_edge + wall))
+        new, n = repair(tri, moved)
+        ref = triangulate(moved, lx, ly, 0.0)
+        assert topology_key(new) == topology_key(ref)
+        assert edge_key_hull(new) == edge_key_hull(ref)
+        fails += n == REPAIR_FALLBACK
+        check_invariants(new, moved)
+    assert fails == 0
+
+
+def test_perfect_lattice_with_rows_sliding_on_the_walls():
+    """Outer rows exactly on the walls (collinear), sliding along them across the lattice:
+    rectangles of grains (cocircular) recur whenever a row is aligned, and every decision of
+    the repair matches the full triangulation."""
+    nx = 8
+    pos, lx, ly = rrn(nx, 6, disorder=0.0)
+    l0 = lx / nx
+    bottom = pos[:, 1] == pos[:, 1].min()
+    top = pos[:, 1] == pos[:, 1].max()
+    pos[bottom, 1] = 0.5 * D
+    pos[top, 1] = ly - 0.5 * D
+    tri = triangulate(pos, lx, ly, 0.0)
+    check_invariants(tri, pos)
+    brute_force_empty_circles(tri, pos)
+    for step in range(60):
+        pos[bottom, 0] = np.mod(pos[bottom, 0] + 0.05 * l0, lx)
+        pos[top, 0] = np.mod(pos[top, 0] - 0.03 * l0, lx)
+        if step == 30:
+            pos[bottom, 0] = np.mod(pos[~(bottom | top), 0][:nx], lx)  # exactly aligned again
+        tri, n = repair(tri, pos)
+        ref = triangulate(pos, lx, ly, 0.0)
+        assert n != REPAIR_FALLBACK
+        assert topology_key(tri) == topology_key(ref), f"step {step}"
+    check_invariants(tri, pos)
+    brute_force_empty_circles(tri, pos)
 
 
 def test_repair_with_moved_lines_and_tiny_systems():
