@@ -4,8 +4,8 @@
     .venv/bin/python benchmarks/contacts.py capture CHECKPOINT_DIR --steps 50 --trace T.npz
     # 2. replay them (timing, admissibility, agreement with another implementation)
     .venv/bin/python benchmarks/contacts.py replay T.npz [--module /path/to/other_contacts.py]
-    # or both: step a checkpoint and report ms per step of the dynamics part
-    .venv/bin/python benchmarks/contacts.py step CHECKPOINT_DIR --steps 50
+    # or step a checkpoint and report ms per step of the dynamics part
+    .venv/bin/python benchmarks/contacts.py step CHECKPOINT_DIR --steps 50 [--module OTHER.py]
 
 CHECKPOINT_DIR is a run folder (``config.toml`` + ``checkpoint.npz``), e.g. from
 ``porenet run --grains 16 --porosity 0.71 --seed 1 --max-steps 1500 --set dynamics.dt=1.0``.
@@ -64,14 +64,15 @@ def capture(run_dir: str, steps: int, trace: str) -> None:
     print(f"{len(calls)} calls, {len(sim.state.positions)} grains -> {trace}")
 
 
-def _replay(mod, tr: dict, repeat: int) -> tuple[float, float, list, int]:
+def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list, int]:
     d, lx, ly = float(tr["diameter"]), float(tr["lx"]), float(tr["ly"])
     yb = (0.0, ly)
     best_rc = best_rv = np.inf
     outs: list = []
     n_contacts = 0
     for _ in range(repeat):
-        nl = mod.NeighbourList(d, lx)
+        nl = mod.NeighbourList(d, lx, warm_start=True) if warm else mod.NeighbourList(d, lx)
+        extra = {"neighbours": nl} if warm else {}
         t_rc = t_rv = 0.0
         outs = []
         n_contacts = 0
@@ -89,6 +90,7 @@ def _replay(mod, tr: dict, repeat: int) -> tuple[float, float, list, int]:
                 lx=lx,
                 y_bounds=yb,
                 frame_velocity=tr[f"{k}_frame_velocity"],
+                **extra,
             )
             t2 = time.perf_counter()
             t_rc += t1 - t0
@@ -97,25 +99,22 @@ def _replay(mod, tr: dict, repeat: int) -> tuple[float, float, list, int]:
             n_contacts += len(res.pairs)
             end = pos + res.dx
             assert contacts.overlaps(end, d, lx) <= 1e-9 * d, k
-            assert end[:, 1].min() >= d / 2 - 1e-12 * d and end[:, 1].max() <= ly - d / 2 + 1e-12 * d
+            assert (
+                end[:, 1].min() >= d / 2 - 1e-12 * d and end[:, 1].max() <= ly - d / 2 + 1e-12 * d
+            )
         best_rc, best_rv = min(best_rc, t_rc), min(best_rv, t_rv)
     return best_rc, best_rv, outs, n_contacts
 
 
-def replay(trace: str, module: str | None, repeat: int) -> None:
+def replay(trace: str, module: str | None, repeat: int, warm: bool) -> None:
     tr = dict(np.load(trace))
     n = int(tr["n_calls"])
-    mods = [("current", contacts)]
+    mods = [("current" + (" (warm start)" if warm else ""), contacts)]
     if module:
-        spec = importlib.util.spec_from_file_location("other_contacts", module)
-        assert spec is not None and spec.loader is not None
-        other = importlib.util.module_from_spec(spec)
-        sys.modules["other_contacts"] = other
-        spec.loader.exec_module(other)
-        mods.append((module, other))
+        mods.append((module, _module(module)))
     results = {}
     for name, mod in mods:
-        t_rc, t_rv, outs, nc = _replay(mod, tr, repeat)
+        t_rc, t_rv, outs, nc = _replay(mod, tr, repeat, warm and mod is contacts)
         results[name] = outs
         print(
             f"{name}: {n} calls, {len(tr['0_positions'])} grains, {nc / n:.0f} contacts/step: "
@@ -124,14 +123,27 @@ def replay(trace: str, module: str | None, repeat: int) -> None:
         )
     if module:
         d = float(tr["diameter"])
-        a, b = results["current"], results[module]
+        a, b = results[mods[0][0]], results[module]
         ddx = max(float(np.abs(x[0].dx - y[0].dx).max()) for x, y in zip(a, b, strict=True))
         vs = max(float(np.abs(tr[f"{k}_v"]).max()) for k in range(n))
         dv = max(float(np.abs(x[1] - y[1]).max()) for x, y in zip(a, b, strict=True))
         print(f"max |dx_current - dx_other| = {ddx / d:.3g} d; max |v diff| = {dv / vs:.3g} max|v|")
 
 
-def step(run_dir: str, steps: int) -> None:
+def _module(path: str):
+    spec = importlib.util.spec_from_file_location("other_contacts", path)
+    assert spec is not None and spec.loader is not None
+    other = importlib.util.module_from_spec(spec)
+    sys.modules["other_contacts"] = other
+    spec.loader.exec_module(other)
+    return other
+
+
+def step(run_dir: str, steps: int, module: str | None) -> None:
+    if module:  # the simulation with another implementation of porenet.contacts
+        other = _module(module)
+        for name in ("NeighbourList", "resolve_contacts", "remove_approach_velocity"):
+            setattr(simulation, name, getattr(other, name))
     sim = _load(run_dir)
     for k in sim.timings:
         sim.timings[k] = 0.0
@@ -158,16 +170,18 @@ def main() -> None:
     r.add_argument("trace")
     r.add_argument("--module")
     r.add_argument("--repeat", type=int, default=3)
+    r.add_argument("--warm", action="store_true", help="NeighbourList(warm_start=True)")
     s = sub.add_parser("step")
     s.add_argument("run_dir")
     s.add_argument("--steps", type=int, default=50)
+    s.add_argument("--module")
     args = ap.parse_args()
     if args.cmd == "capture":
         capture(args.run_dir, args.steps, args.trace)
     elif args.cmd == "replay":
-        replay(args.trace, args.module, args.repeat)
+        replay(args.trace, args.module, args.repeat, args.warm)
     else:
-        step(args.run_dir, args.steps)
+        step(args.run_dir, args.steps, args.module)
 
 
 if __name__ == "__main__":

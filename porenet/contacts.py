@@ -6,21 +6,23 @@ All lengths are metres, velocities m/s. Grains are disks of one diameter d, cent
 a centre must stay within [y_out + d/2, y_in − d/2].
 
 :func:`resolve_contacts` turns proposed displacements (from the drag integrator) into admissible
-ones. It is a projection: the corrected end positions are (to the iteration tolerance) the
-admissible configuration nearest to the proposed one, with corrections along the contact normals
-only, split equally between the two grains of a pair (equal masses) and given to the grain alone
-at a wall. A grain driven obliquely into another therefore keeps its tangential motion and loses
-its normal one (frictionless sliding). Each round runs a few Jacobi sweeps over the violated pair
-constraints (corrections averaged over each grain's active constraints), followed by the wall
-constraints, and then, if pairs are still violated, one Newton step: the linearised problem
-solved on its dual by a sparse primal–dual active-set method, or, when that cycles (redundant
-contacts in jammed clusters make the multipliers non-unique), by MPRGP, a projected conjugate
-gradient method for bound-constrained QPs; if neither converges the step is dropped and plain
-Jacobi sweeps continue. Rounds repeat until every pair distance is
-≥ d(1 − tol/2). Pair candidates come from a Verlet list (:class:`NeighbourList`, a periodic
-:class:`scipy.spatial.cKDTree`) that contains every pair closer than d + 2·m, m ≥ the largest
-final displacement (rebuilt if corrections push a grain further), so no pair that can touch is
-missed. ``docs/dynamics.md`` has the details and the measured costs.
+ones by projection rounds: the pair constraints of the working set (pairs closer than
+d(1 + 0.05) at the current end positions q) are linearised at q, n_k·(c_i − c_j) ≥ t_k − |s_k|,
+with the wall constraints of grains near a wall, and q is moved to the nearest point of that
+polyhedron, min ½|c|² (equal masses; a pinned grain takes no correction): a convex QP. The
+correction is along the contact normals only (frictionless sliding: a grain driven obliquely into
+another keeps its tangential motion), and since the half-plane n·s ≥ t lies inside |s| ≥ t every
+working-set pair is admissible after the round; one round is the rule, a second one only when a
+pair outside the working set was pushed into contact. The QP is solved by an augmented
+Lagrangian method with semismooth Newton inner steps (fast when the active set settles in a few
+factorisations), and when that exceeds a small budget, by a primal–dual interior point method
+(robust for near-degenerate jammed piles, where redundant contacts make the multipliers
+non-unique) polished by the Newton solver; only if both fail do plain Jacobi sweeps take over.
+Rounds repeat until every pair distance is ≥ d(1 − tol/2). Pair candidates come from a Verlet
+list (:class:`NeighbourList`, a periodic :class:`scipy.spatial.cKDTree`) that contains every
+pair closer than d + 2·m + 0.05d, m ≥ the largest final displacement (rebuilt if corrections
+push a grain further), so no pair that can touch is missed. ``docs/dynamics.md`` has the
+details and the measured costs.
 
 Guarantee. If the start configuration is admissible (every pair distance ≥ d(1 − tol), every
 centre within the walls) the result is admissible: after ``max_iterations`` sweeps, every grain
@@ -29,9 +31,9 @@ the check is repeated; a pair of grains both at their start positions is admissi
 ends.
 :attr:`ContactResult.n_scaled_back` counts such grains (zero in normal operation).
 
-:func:`remove_approach_velocity` makes the velocities consistent with the contacts: the
-approaching normal relative velocity of every contact is removed (perfectly inelastic,
-frictionless, equal masses), and the component into a wall is removed.
+:func:`remove_approach_velocity` makes the velocities consistent with the contacts: the new
+velocities are the projection of the old ones onto {no contact approaches, no grain moves into a
+wall} (perfectly inelastic, frictionless, equal masses), the same QP and solver.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
@@ -53,6 +56,19 @@ __all__ = [
     "remove_approach_velocity",
     "resolve_contacts",
 ]
+
+#: pairs closer than d(1 + _BAND) (and grains that close to a wall) enter a projection round
+_BAND = 0.05
+#: Newton (QP) rounds of one call before plain sweeps take over
+_MAX_ROUNDS = 50
+#: factorisation budget of the active-set (augmented Lagrangian) solver before the interior point
+_BUDGET = 6
+#: factorisation budget of the active-set polish after an interior point solve
+_POLISH = 6
+#: Newton matrices up to this size are factorised densely (Cholesky), larger ones by sparse LU
+_DENSE_MAX = 200
+#: the same for the interior point matrices (refactorised every iteration)
+_DENSE_MAX_IPM = 50
 
 
 @dataclass(frozen=True)
@@ -133,16 +149,49 @@ class NeighbourList:
     rebuilds (with :func:`candidate_pairs`) only when needed, so the common step costs O(N)
     with no tree search. Pass one instance to every :func:`resolve_contacts` call of a run; the
     caller's positions may be x-wrapped between calls.
+
+    With ``warm_start=True`` it also carries the contact multipliers (the normal "forces" of the
+    projection QPs) of the last :func:`resolve_contacts` and :func:`remove_approach_velocity`
+    calls that were given it, keyed by pair and wall, and the next calls start their QP from
+    them. (Measured: no consistent gain yet, so it is off by default.) The results then depend
+    on that state to within the solver tolerance, not bit for bit: a run that must resume
+    bit-identically calls :meth:`reset` at the same steps in the resumed and the uninterrupted
+    run (e.g. at every checkpoint step). The results never depend on which pairs beyond d(1 + 0.05) the list holds.
     """
 
-    def __init__(self, diameter: float, lx: float, skin: float = 0.3) -> None:
+    def __init__(
+        self, diameter: float, lx: float, skin: float = 0.3, *, warm_start: bool = False
+    ) -> None:
         self.diameter = require_range("diameter", float(diameter), 0.0, None, low_open=True)
         self.lx = require_range("lx", float(lx), 0.0, None, low_open=True)
         self.skin = require_range("skin", float(skin), 0.0, None, low_open=True)
+        self.warm_start = bool(warm_start)
         self.n_builds = 0
         self._ref: np.ndarray | None = None
         self._radius = 0.0
         self._i = self._j = np.zeros(0, dtype=np.intp)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm-start multipliers and the Verlet list (the next call starts cold)."""
+        self._ref = None
+        self._warm: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _recall(self, kind: str, keys: np.ndarray) -> np.ndarray | None:
+        """Stored multipliers of ``kind`` for the row ``keys`` (0 for unknown rows), or None."""
+        if not self.warm_start or kind not in self._warm:
+            return None
+        k, lam = self._warm[kind]
+        if k.size == 0:
+            return None
+        pos = np.minimum(np.searchsorted(k, keys), k.size - 1)
+        return np.where(k[pos] == keys, lam[pos], 0.0)
+
+    def _store(self, kind: str, keys: np.ndarray, lam: np.ndarray) -> None:
+        if self.warm_start:
+            keep = lam > 0.0
+            order = np.argsort(keys[keep], kind="stable")
+            self._warm[kind] = (keys[keep][order], lam[keep][order])
 
     def candidates(
         self, positions: np.ndarray, reach: float
@@ -212,7 +261,7 @@ def resolve_contacts(
     neighbours: NeighbourList | None = None,
     max_iterations: int = 2000,
     stall_window: int = 100,
-    jacobi_sweeps: int = 4,
+    jacobi_sweeps: int = 0,
     relaxation: float = 1.0,
     contact_gap: float = 1e-6,
 ) -> ContactResult:
@@ -227,8 +276,11 @@ def resolve_contacts(
     across steps (strongly recommended in a run; without it a tree is built every call). When
     nothing touches, ``dx`` is returned unchanged (bit for bit) apart from wall clamping.
     ``contact_gap`` (relative to d) decides which pairs and walls are reported as in contact.
-    ``max_iterations`` caps the projection sweeps before the fallback; the fallback also starts
-    when the largest overlap has not halved over ``stall_window`` sweeps (a jammed cluster).
+    ``max_iterations`` caps the projection rounds (QP solves and Jacobi sweeps) before the
+    fallback; ``max_iterations = 0`` is the fallback alone. ``jacobi_sweeps`` Jacobi sweeps run
+    before each QP (default none; negative: sweeps only, no QP). The sweeps, used when a QP
+    fails, go to the fallback when the largest overlap has not halved over ``stall_window``
+    sweeps (a jammed cluster); ``relaxation`` scales their averaged corrections.
     """
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim != 2 or pos.shape[1] != 2:
@@ -270,13 +322,15 @@ def resolve_contacts(
     _clamp_walls(pos[:, 1], step, ylo, yhi, mobile)
     dist_ok = d * (1.0 - 0.5 * tol)  # internal target: half the allowed overlap
     target = d * (1.0 + tol)  # a violated pair is pushed a little beyond contact
-    near = d * 1.1  # pairs closer than this form the working set of the inner sweeps
+    near = d * (1.0 + _BAND)  # pairs closer than this form the working set of a round
 
     def magnitude(a: np.ndarray) -> float:
         return float(np.sqrt((a * a).sum(axis=1)).max()) if a.shape[0] else 0.0
 
     def pairs_for(reach: float):
-        i, j, shift = neighbours.candidates(pos, reach)
+        # every pair closer than d + 2·reach + band·d at the start: with |dx| ≤ reach this is
+        # every pair closer than `near` at the end, whatever list (fresh or reused) it comes from
+        i, j, shift = neighbours.candidates(pos, reach + 0.5 * _BAND * d)
         wsum = weight[i] + weight[j]
         keep = wsum > 0  # both pinned: nothing can change the pair
         i, j, shift, wsum = i[keep], j[keep], shift[keep], wsum[keep]
@@ -286,7 +340,7 @@ def resolve_contacts(
     builds0 = neighbours.n_builds
     proposal = step.copy()
     reach = max(magnitude(step), 1e-3 * d)
-    reach_cap = max(reach, (0.49 * lx - d) / 2.0)
+    reach_cap = max(reach, (0.49 * lx - d) / 2.0 - 0.5 * _BAND * d)
     i, j, shift, sep0, share_i, share_j = pairs_for(reach)
     if sep0.shape[0]:
         d2 = (sep0 * sep0).sum(axis=1)
@@ -301,7 +355,8 @@ def resolve_contacts(
     history: list[float] = []
     stalled = False
     newton_steps = 0
-    try_newton = jacobi_sweeps >= 0
+    try_qp = jacobi_sweeps >= 0
+    qp_failures = 0
     converged = False
     while True:
         q = pos + step
@@ -323,7 +378,7 @@ def resolve_contacts(
             continue
         if iterations >= max_iterations:
             break
-        # inner sweeps on the pairs near contact, with grain-local arrays
+        # the working set: pairs near contact, with grain-local arrays
         w = dist2 < near * near
         wi, wj, wshift, wsep0 = i[w], j[w], shift[w], sep0[w]
         wsi, wsj = share_i[w], share_j[w]
@@ -333,27 +388,33 @@ def resolve_contacts(
         p0 = pos[grains]
         st = step[grains]
         mob = mobile[grains]
-        inner = jacobi_sweeps + 1 if try_newton else 200
+        inner = jacobi_sweeps + 1 if try_qp else 200
         for sweep in range(inner):
             lq = p0 + st
             s_ = _separation(lq, li, lj, wshift)
             dd = (s_ * s_).sum(axis=1)
             if not (dd < dist_ok * dist_ok).any() or iterations >= max_iterations:
                 break
+            iterations += 1
+            if try_qp and sweep == jacobi_sweeps:
+                # one Newton round: project onto the constraints linearised here (a QP)
+                newton_steps += 1
+                first = newton_steps == 1
+                keys = (grains, wi.astype(np.int64) * n + wj, n)
+                warm = neighbours if (first and neighbours.warm_start) else None
+                if _project_linearised(
+                    p0, st, li, lj, wshift, wsep0, mob, d, target, dist_ok, ylo, yhi, keys, warm
+                ):
+                    _clamp_walls(p0[:, 1], st, ylo, yhi, mob)
+                    break
+                qp_failures += 1
+                try_qp = False  # degenerate beyond the QP solver: sweeps from here on
+                continue
             # stall detection: the largest overlap must halve every `stall_window` sweeps
             history.append(d - np.sqrt(dd.min()))
             if len(history) > 2 * stall_window and history[-1] > 0.5 * history[-1 - stall_window]:
                 stalled = True
                 break
-            iterations += 1
-            if try_newton and sweep == jacobi_sweeps:
-                # Jacobi is slow on chains and piles: try a Newton (active-set) step instead
-                newton_steps += 1
-                if _active_set_projection(p0, st, li, lj, wshift, mob, d, target, ylo, yhi) > 0:
-                    _clamp_walls(p0[:, 1], st, ylo, yhi, mob)
-                    break
-                try_newton = False  # it cycled: plain sweeps from here on
-                continue
             act = dd < d * d
             ia, ja = li[act], lj[act]
             sa = s_[act]
@@ -375,6 +436,8 @@ def resolve_contacts(
         step[grains] = st
         if stalled:
             break
+        if try_qp and newton_steps >= _MAX_ROUNDS:
+            try_qp = False  # the rounds do not settle (pairs keep entering): sweeps
 
     scaled_back = 0
     if not converged:
@@ -426,167 +489,445 @@ def resolve_contacts(
     )
 
 
-def _active_set_projection(
+class _Rows:
+    """A linear constraint system A c ≥ g on grain displacements (or velocity changes) c.
+
+    c is flat, (x_0, y_0, x_1, y_1, ...) over ``ng`` grains. Pair rows k (grains a_k, b_k, unit
+    normal n_k from b to a): m_a n_k·c_a − m_b n_k·c_b, with m = 1 for a mobile grain and 0 for a
+    pinned one; wall rows: σ·c_y of a mobile grain (σ = +1 at the bottom wall, −1 at the top).
+    A is kept as index arrays (4 entries a pair row, 1 a wall row), so Aᵀλ and A·c are bincounts
+    and gathers; a scipy matrix is built only for the Newton matrix of an active set.
+    """
+
+    def __init__(
+        self,
+        ng: int,
+        pa: np.ndarray,
+        pb: np.ndarray,
+        nrm: np.ndarray,
+        mob: np.ndarray,
+        wg: np.ndarray,
+        wsign: np.ndarray,
+    ) -> None:
+        ma = mob[pa].astype(np.float64)
+        mb = mob[pb].astype(np.float64)
+        self.ng = ng
+        self.kp = pa.size
+        self.nc = pa.size + wg.size
+        self.pcols = np.column_stack((2 * pa, 2 * pa + 1, 2 * pb, 2 * pb + 1))
+        self.pvals = np.column_stack(
+            (nrm[:, 0] * ma, nrm[:, 1] * ma, -nrm[:, 0] * mb, -nrm[:, 1] * mb)
+        )
+        self.wcols = 2 * wg + 1
+        self.wvals = np.asarray(wsign, dtype=np.float64)
+
+    def at(self, lam: np.ndarray) -> np.ndarray:
+        """Aᵀλ, shape (2·ng,)."""
+        kp, m = self.kp, 2 * self.ng
+        c = np.bincount(self.pcols.ravel(), (self.pvals * lam[:kp, None]).ravel(), minlength=m)
+        if self.wcols.size:
+            c += np.bincount(self.wcols, self.wvals * lam[kp:], minlength=m)
+        return c
+
+    def a(self, c: np.ndarray) -> np.ndarray:
+        """A·c, shape (nc,)."""
+        return np.concatenate(
+            ((self.pvals * c[self.pcols]).sum(axis=1), self.wvals * c[self.wcols])
+        )
+
+    def newton_solver(self, active: np.ndarray, rho: float):
+        """A solver for (I + ρ A_SᵀA_S) x = b over the rows S = ``active`` (bool).
+
+        Only the coordinates that appear in S are coupled (elsewhere the matrix is I). Small
+        systems are assembled densely (one BLAS product) and Cholesky-factorised; large ones
+        as the product BᵀB of one CSR matrix B = [√ρ A_S; I] built from raw arrays, factorised
+        by SuperLU in symmetric mode (fill-reducing ordering of the symmetric pattern,
+        diagonal pivots: the matrix is SPD).
+        """
+        kp = self.kp
+        rp = np.flatnonzero(active[:kp])
+        rw = np.flatnonzero(active[kp:])
+        cols, inv = np.unique(
+            np.concatenate((self.pcols[rp].ravel(), self.wcols[rw])), return_inverse=True
+        )
+        m = cols.size
+        npr, nw = rp.size, rw.size
+        lc_p = inv[: 4 * npr]
+        lc_w = inv[4 * npr :]
+        if m <= _DENSE_MAX:
+            a = np.zeros((npr + nw, m))
+            a[np.repeat(np.arange(npr), 4), lc_p] = self.pvals[rp].ravel()
+            a[npr + np.arange(nw), lc_w] = self.wvals[rw]
+            h = rho * (a.T @ a)
+            h.flat[:: m + 1] += 1.0
+            cf = sla.cho_factor(h, lower=True, check_finite=False)
+
+            def solve_local(b: np.ndarray) -> np.ndarray:
+                return sla.cho_solve(cf, b, check_finite=False)
+
+        elif npr + nw < m:
+            # fewer rows than coordinates: the same solve through the dual (Woodbury),
+            # (I + ρAᵀA)⁻¹ = I − Aᵀ(AAᵀ + I/ρ)⁻¹A, a smaller sparse SPD factorisation; the
+            # regularisation enters as one extra column of value 1/√ρ per row
+            ns = npr + nw
+            inv_r = 1.0 / np.sqrt(rho)
+            extra = m + np.arange(ns)
+            indices = np.concatenate(
+                (
+                    np.column_stack((lc_p.reshape(npr, 4), extra[:npr])).ravel(),
+                    np.column_stack((lc_w, extra[npr:])).ravel(),
+                )
+            )
+            data = np.concatenate(
+                (
+                    np.column_stack((self.pvals[rp], np.full(npr, inv_r))).ravel(),
+                    np.column_stack((self.wvals[rw], np.full(nw, inv_r))).ravel(),
+                )
+            )
+            indptr = np.concatenate((np.arange(0, 5 * npr, 5), 5 * npr + 2 * np.arange(nw + 1)))
+            a_reg = sp.csr_matrix((data, indices, indptr), shape=(ns, m + ns))
+            k = a_reg @ a_reg.T  # symmetric: its CSR arrays are those of a CSC matrix
+            lu = spla.splu(
+                sp.csc_matrix((k.data, k.indices, k.indptr), shape=k.shape),
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+            a_mat = sp.csr_matrix(
+                (
+                    np.concatenate((self.pvals[rp].ravel(), self.wvals[rw])),
+                    np.concatenate((lc_p, lc_w)),
+                    np.concatenate((np.arange(0, 4 * npr + 1, 4), 4 * npr + np.arange(1, nw + 1))),
+                ),
+                shape=(ns, m),
+            )
+            a_t = a_mat.T
+
+            def solve_local(b: np.ndarray) -> np.ndarray:
+                return b - a_t @ lu.solve(a_mat @ b)
+
+        else:
+            r = np.sqrt(rho)
+            indices = np.concatenate((lc_p, lc_w, np.arange(m)))
+            data = np.concatenate((r * self.pvals[rp].ravel(), r * self.wvals[rw], np.ones(m)))
+            indptr = np.concatenate(
+                (
+                    np.arange(0, 4 * npr + 1, 4),
+                    4 * npr + np.arange(1, nw + 1),
+                    4 * npr + nw + np.arange(1, m + 1),
+                )
+            )
+            b_mat = sp.csr_matrix((data, indices, indptr), shape=(npr + nw + m, m))
+            h = (b_mat.T @ b_mat).tocsc()
+            lu = spla.splu(
+                h,
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+            solve_local = lu.solve
+
+        def solve(b: np.ndarray) -> np.ndarray:
+            x = b.copy()
+            x[cols] = solve_local(b[cols])
+            return x
+
+        return solve
+
+
+def _solve_qp(
+    rows: _Rows,
+    g: np.ndarray,
+    *,
+    tol: float,
+    lam0: np.ndarray | None = None,
+    comp_tol: float = 1e-8,
+    rho: float = 1e6,
+    rho_growth: float = 10.0,
+    rho_max: float = 1e8,
+    max_outer: int = 60,
+    max_newton: int = 40,
+    max_factorisations: int | None = None,
+) -> tuple[np.ndarray | None, np.ndarray, int]:
+    """min ½|c|² subject to A c ≥ g (``rows``); returns ``(c, λ, factorisations)``.
+
+    c is None when the solver failed. Augmented Lagrangian (the method of multipliers, i.e. the
+    proximal point method on the dual, which does not care that redundant contacts in jammed
+    clusters make the multipliers non-unique) with exact inner solves: for multipliers λ (start
+    ``lam0`` or 0) minimise the convex, piecewise quadratic φ(c) = ½|c|² + ρ/2·|max(0, g + λ/ρ −
+    A c)|² by semismooth Newton steps, (I + ρ A_SᵀA_S) δ = −∇φ over the rows S where the max is
+    positive (always SPD), with an Armijo line search; a full step that keeps S is the exact
+    minimiser of that piece. Then λ ← ρ·max(0, g + λ/ρ − A c). Stop when λ changes by at most
+    ρ·``comp_tol`` and A c ≥ g − ``tol``. When the violation stagnates (nearly dependent
+    constraints need large multipliers) ρ grows tenfold. Factorisations are cached per active set
+    and ρ: in the final outer iterations S no longer changes and each costs one back-substitution.
+    Fails when the problem is infeasible (a compressed closed ring: λ grows without bound) or an
+    iteration cap is reached.
+    """
+    if max_factorisations is None:
+        max_factorisations = _BUDGET
+    n2 = 2 * rows.ng
+    c = np.zeros(n2)
+    lam = np.zeros(rows.nc) if lam0 is None else np.maximum(lam0, 0.0)
+    if not (g > 0.0).any() and not lam.any():
+        return c, lam, 0
+    cache: dict[tuple[bytes, float], object] = {}
+    ac = np.zeros(rows.nc)
+    viol_prev = np.inf
+    # the first Newton matrix: the rows violated at c = 0 and, warm, those that carried force
+    guess = (g > 0.0) | (lam > 0.0) if lam0 is not None else None
+    for _ in range(max_outer):
+        base = g + lam / rho
+        for _ in range(max_newton):
+            r = base - ac
+            if guess is not None:
+                # a step to the minimiser of the quadratic piece of the guessed rows (taken in
+                # full, as in a primal-dual active set step), then plain semismooth Newton
+                act, guess = guess, None
+                rp = np.where(act, r, 0.0)
+                first = True
+            else:
+                act = r > 0.0
+                rp = np.where(act, r, 0.0)
+                first = False
+            grad = c - rho * rows.at(rp)
+            key = (np.packbits(act).tobytes(), rho)
+            solve = cache.get(key)
+            if solve is None:
+                if len(cache) >= max_factorisations:
+                    return None, lam, len(cache)
+                try:
+                    solve = rows.newton_solver(act, rho)
+                except (np.linalg.LinAlgError, RuntimeError):
+                    return None, lam, len(cache)
+                cache[key] = solve
+            delta = -solve(grad)
+            ad = rows.a(delta)
+            r1 = r - ad
+            if np.array_equal(r1 > 0.0, act) or float(np.abs(delta).max()) <= 1e-3 * tol:
+                c += delta  # the exact minimiser of this quadratic piece (or converged)
+                ac += ad
+                break
+            if first:
+                c += delta
+                ac += ad
+                continue
+            # Armijo backtracking on φ (convex, C¹): φ(t) = ½|c + tδ|² + ρ/2|max(0, r − t·ad)|²
+            phi0 = 0.5 * (c @ c) + 0.5 * rho * (rp @ rp)
+            slope = float(grad @ delta)
+            if not slope < 0.0:
+                break  # at the minimiser to rounding
+            t = 1.0
+            for _ in range(40):
+                ct = c + t * delta
+                rt = np.maximum(r - t * ad, 0.0)
+                if 0.5 * (ct @ ct) + 0.5 * rho * (rt @ rt) <= phi0 + 1e-4 * t * slope:
+                    break
+                t *= 0.5
+            c += t * delta
+            ac += t * ad
+            if t * float(np.abs(delta).max()) <= 1e-3 * tol:
+                break  # zig-zag across a kink at the rounding level: the outer update goes on
+        ac = rows.a(c)  # fresh product: no drift of the incremental updates
+        lam_new = rho * np.maximum(base - ac, 0.0)
+        change = float(np.abs(lam_new - lam).max())
+        lam = lam_new
+        if not np.isfinite(change):
+            return None, lam, len(cache)
+        viol = float((g - ac).max())
+        if change <= rho * comp_tol and viol <= tol:
+            return c, lam, len(cache)
+        if viol > 0.25 * viol_prev and rho < rho_max:
+            rho = min(rho_growth * rho, rho_max)  # continuation: a stiffer penalty
+        viol_prev = viol
+    return None, lam, len(cache)
+
+
+def _max_step(x: np.ndarray, dx: np.ndarray) -> float:
+    """Largest α ≤ 1 with x + α·dx ≥ 0 (x > 0)."""
+    neg = dx < 0.0
+    return min(1.0, float((-x[neg] / dx[neg]).min())) if neg.any() else 1.0
+
+
+def _solve_qp_ipm(
+    rows: _Rows, g: np.ndarray, *, tol: float, max_iter: int = 60
+) -> tuple[np.ndarray | None, np.ndarray, int]:
+    """min ½|c|² subject to A c ≥ g by a primal–dual interior point method on the dual.
+
+    With c = Aᵀλ the KKT system is AAᵀλ − s = g, λ ≥ 0, s ≥ 0, λ∘s = 0. Mehrotra's
+    predictor–corrector steps solve (AAᵀ + diag(s/λ)) Δλ = rhs — SPD whatever the redundancy of
+    the contacts, with a fixed sparsity pattern (one symbolic set-up, the diagonal refreshed per
+    iteration). Robust where the active-set Newton zig-zags (near-degenerate jammed piles) at
+    the price of one factorisation per iteration (typically 15–30). Stops when the residual of
+    AAᵀλ − s = g and the complementarity λ·s/nc are below ``tol``; returns ``(c, λ_S,
+    iterations)`` with λ_S the multipliers of the rows with λ > s (zero elsewhere), c None when
+    the iteration cap is reached (an infeasible problem: λ grows without bound).
+    """
+    nc = rows.nc
+    scale = float(np.abs(g).max())
+    if scale == 0.0:
+        return np.zeros(2 * rows.ng), np.zeros(nc), 0
+    b = g / scale
+    t = tol / scale
+    # the dual Gram matrix M = AAᵀ, once (rows: 4 entries a pair, 1 a wall)
+    kp = rows.kp
+    indptr = np.concatenate((np.arange(0, 4 * kp + 1, 4), 4 * kp + np.arange(1, nc - kp + 1)))
+    a_mat = sp.csr_matrix(
+        (
+            np.concatenate((rows.pvals.ravel(), rows.wvals)),
+            np.concatenate((rows.pcols.ravel(), rows.wcols)),
+            indptr,
+        ),
+        shape=(nc, 2 * rows.ng),
+    )
+    m_csc = (a_mat @ a_mat.T).tocsc()
+    m_csc.sort_indices()
+    dense = nc <= _DENSE_MAX_IPM
+    if dense:
+        m_dense = m_csc.toarray()
+        diag0 = np.diag(m_dense).copy()
+    else:
+        # positions of the diagonal entries in the CSC data (every diagonal entry exists: ≥ 1)
+        col_of = np.repeat(np.arange(nc), np.diff(m_csc.indptr))
+        diag_pos = np.flatnonzero(m_csc.indices == col_of)
+        diag0 = m_csc.data[diag_pos].copy()
+
+    def mv(x: np.ndarray) -> np.ndarray:
+        return rows.a(rows.at(x))
+
+    lam = np.ones(nc)
+    s = np.ones(nc)
+    for it in range(1, max_iter + 1):
+        rp = mv(lam) - s - b
+        mu = float(lam @ s) / nc
+        if np.abs(rp).max() <= t and mu <= 0.01 * t:
+            return rows.at(lam) * scale, np.where(lam > s, lam, 0.0) * scale, it
+        if not (np.isfinite(mu) and mu < 1e12):
+            return None, lam, it
+        dg = s / lam
+        try:
+            if dense:
+                mat = m_dense.copy()
+                mat.flat[:: nc + 1] = diag0 + dg
+                cf = sla.cho_factor(mat, lower=True, check_finite=False)
+
+                def solve(r: np.ndarray, cf=cf) -> np.ndarray:
+                    return sla.cho_solve(cf, r, check_finite=False)
+
+            else:
+                m_csc.data[diag_pos] = diag0 + dg
+                solve = spla.splu(
+                    m_csc,
+                    permc_spec="MMD_AT_PLUS_A",
+                    diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True},
+                ).solve
+        except (np.linalg.LinAlgError, RuntimeError):
+            return None, lam, it
+
+        # M Δλ − Δs = −rp, s Δλ + λ Δs = −rc, for the affine and the corrected rc
+        rc = lam * s
+        dl_a = solve(-rp - rc / lam)
+        ds_a = (-rc - s * dl_a) / lam
+        a_p = min(_max_step(lam, dl_a), _max_step(s, ds_a))
+        mu_aff = float((lam + a_p * dl_a) @ (s + a_p * ds_a)) / nc
+        sigma = (mu_aff / mu) ** 3 if mu > 0.0 else 0.0
+        rc = lam * s + dl_a * ds_a - sigma * mu
+        dl = solve(-rp - rc / lam)
+        ds = (-rc - s * dl) / lam
+        step = 0.99 * min(_max_step(lam, dl), _max_step(s, ds))
+        lam = lam + step * dl
+        s = s + step * ds
+    return None, lam, max_iter
+
+
+def _solve(
+    rows: _Rows, g: np.ndarray, tol: float, lam0: np.ndarray | None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The QP of a projection round: the active-set Newton solver with a small budget (it is
+    fast when the active set settles quickly, and with a warm start); when that budget is spent,
+    the interior point method, then a polish by the active-set solver started from the rows the
+    interior point method found active (interior points leave degenerate rows — no force, no
+    gap — open by √μ). Returns ``(c, λ)`` (λ None after an unpolished interior point solve)."""
+    c, lam, _ = _solve_qp(rows, g, tol=tol, lam0=lam0)
+    if c is not None:
+        return c, lam
+    c, lam_ipm, _ = _solve_qp_ipm(rows, g, tol=tol)
+    if c is None:
+        return None, None
+    c2, lam2, _ = _solve_qp(rows, g, tol=tol, lam0=lam_ipm, max_factorisations=_POLISH)
+    if c2 is not None:
+        return c2, lam2
+    return c, None  # admissible to tol; degenerate rows may stay open by √μ
+
+
+def _project_linearised(
     p0: np.ndarray,
     st: np.ndarray,
     li: np.ndarray,
     lj: np.ndarray,
     shift: np.ndarray,
+    sep0: np.ndarray,
     mob: np.ndarray,
     d: float,
     target: float,
+    dist_ok: float,
     ylo: float,
     yhi: float,
-    max_active_set: int = 20,
-    reg: float = 1e-8,
-    max_dual_size: int = 4000,
-    max_direct_size: int = 20000,
-) -> int:
-    """One Newton step of the projection on a working set (grain-local arrays; ``st`` updated).
+    keys: tuple[np.ndarray, np.ndarray, int],
+    warm: NeighbourList | None,
+) -> bool:
+    """One Newton round of the projection on a working set (grain-local arrays; ``st`` updated).
 
     Linearises every pair constraint at the current end positions q = p0 + st,
-    n_k·(c_i − c_j) ≥ target − |q_i − q_j|, and the wall constraints of grains near a wall, and
-    solves min ½Σ|c|² (equal masses, pinned grains fixed) under them by a primal–dual active
-    set method on the dual: (A_S A_Sᵀ) λ_S = g_S, λ ≥ 0, A c ≥ g with c = Aᵀλ, and by
-    :func:`_mprgp` on min ½|Aᵀλ|² − gᵀλ, λ ≥ 0 when the active set cycles. The outward
-    normal constraint is a half-plane inside the admissible set |q_i − q_j| ≥ d, so a solution
-    of the linearised problem is admissible for those pairs. Returns the iterations used, negated
-    (and ``st`` left unchanged) when neither method converged.
+    n_k·(c_i − c_j) ≥ t_k − |q_i − q_j|, with t_k = ``target`` for a violated pair (distance
+    < ``dist_ok``) and t_k = min(target, distance) for the others (they may not approach, but
+    need not be pushed: a closed ring of exactly touching grains stays feasible), and the wall
+    constraints of the mobile grains within band·d of a wall, and solves min ½Σ|c|² (equal
+    masses, pinned grains fixed) under them with :func:`_solve`. The half-plane n·s ≥ t lies
+    inside the set |s| ≥ t (|s| ≥ n·s for a unit n), so the result is admissible for every pair
+    of the working set.
+    ``keys`` = (global grain ids, pair keys i·N + j, N) name the rows for the warm start kept in
+    ``warm`` (a :class:`NeighbourList` with ``warm_start``, or None). Returns False (``st``
+    unchanged) when the QP solver failed.
     """
     ng = p0.shape[0]
     q = p0 + st
     sep = _separation(q, li, lj, shift)
     dist = np.sqrt((sep * sep).sum(axis=1))
-    nrm = sep / np.maximum(dist, 1e-300)[:, None]
-    g_pair = target - dist
-    wl = np.flatnonzero((q[:, 1] < ylo + 0.1 * d) & mob)
-    wh = np.flatnonzero((q[:, 1] > yhi - 0.1 * d) & mob)
-    kp = li.size
-    m = mob.astype(np.float64)
-    # constraint matrix A (rows: pairs, low walls, high walls; columns: 2·grain + axis)
-    rows = np.concatenate(
-        (np.repeat(np.arange(kp), 4), kp + np.arange(wl.size), kp + wl.size + np.arange(wh.size))
+    tiny = dist < 1e-12 * d
+    if tiny.any():  # coincident centres (only after a huge step): the start direction
+        sep[tiny] = sep0[tiny]
+        dist[tiny] = 0.0
+        norm = np.sqrt((sep * sep).sum(axis=1))
+    else:
+        norm = dist
+    nrm = sep / norm[:, None]
+    wl = np.flatnonzero(mob & (q[:, 1] < ylo + _BAND * d))
+    wh = np.flatnonzero(mob & (q[:, 1] > yhi - _BAND * d))
+    rows = _Rows(
+        ng,
+        li,
+        lj,
+        nrm,
+        mob,
+        np.concatenate((wl, wh)),
+        np.concatenate((np.ones(wl.size), -np.ones(wh.size))),
     )
-    cols = np.concatenate(
-        (
-            np.column_stack((2 * li, 2 * li + 1, 2 * lj, 2 * lj + 1)).ravel(),
-            2 * wl + 1,
-            2 * wh + 1,
-        )
-    )
-    vals = np.concatenate(
-        (
-            np.column_stack(
-                (nrm[:, 0] * m[li], nrm[:, 1] * m[li], -nrm[:, 0] * m[lj], -nrm[:, 1] * m[lj])
-            ).ravel(),
-            np.ones(wl.size),
-            -np.ones(wh.size),
-        )
-    )
-    nc = kp + wl.size + wh.size
-    if nc > max_direct_size:
-        return -1  # a cluster this large is left to the sweeps (and the fallback)
-    a = sp.csr_matrix((vals, (rows, cols)), shape=(nc, 2 * ng))
-    g = np.concatenate((g_pair, ylo - q[wl, 1], q[wh, 1] - yhi))
-    gs = g / d  # dimensionless: λ and slacks in units of d
-    active = gs > 0.0
-    lam = np.zeros(nc)
-    converged = False
-    it = 0
-    for it in range(1, max_active_set + 1):  # noqa: B007
-        idx = np.flatnonzero(active)
-        lam[:] = 0.0
-        if idx.size:
-            a_s = a[idx]
-            mat = (a_s @ a_s.T).tocsc() + reg * sp.identity(idx.size, format="csc")
-            lam[idx] = spla.spsolve(mat, gs[idx])
-        slack = a @ (a.T @ lam) - gs
-        # PDAS update: keep constraints with λ > 0, add those the step violates
-        new_active = (lam > 1e-14) | (slack < -1e-12)
-        if np.array_equal(new_active, active):
-            converged = (lam >= 0.0).all()
-            break
-        active = new_active
-    if not converged:
-        # cycling: redundant contacts make the multipliers non-unique. The dual problem is
-        # still a convex bound-constrained QP; solve it with MPRGP (robust to degeneracy)
-        if nc > max_dual_size:
-            return -it  # too large for the dual solver: leave it to the sweeps and fallback
-        at = a.T.tocsr()
-        lam, ok, n_it = _mprgp(lambda x: a @ (at @ x), gs, tol=1e-11, maxiter=20 * nc)
-        it += n_it
-        if not (ok and np.isfinite(lam).all()):
-            return -it
-    c = (a.T @ lam) * d
-    st += c.reshape(ng, 2)
-    return it
-
-
-def _mprgp(
-    matvec, b: np.ndarray, *, tol: float, maxiter: int, gamma: float = 1.0
-) -> tuple[np.ndarray, bool, int]:
-    """Minimise ½xᵀAx − bᵀx subject to x ≥ 0 (A symmetric positive definite, via ``matvec``).
-
-    Dostál's MPRGP (modified proportioning with reduced gradient projections): conjugate
-    gradients on the free set, expansion steps along the projected free gradient when a CG step
-    would leave the feasible set, proportioning steps that release bound variables. Stops when
-    the projected gradient is below ``tol`` (max norm). Returns ``(x, converged, iterations)``.
-    """
-    n = b.size
-    x = np.zeros(n)
-    g = -b.copy()
-    # step length for the projections: 1.9/‖A‖, ‖A‖ estimated by a few power iterations
-    v = np.ones(n) / np.sqrt(max(n, 1))
-    norm_a = 1.0
-    for _ in range(20):
-        w = matvec(v)
-        norm_a = float(np.linalg.norm(w))
-        if norm_a == 0.0:
-            return x, True, 0
-        v = w / norm_a
-    abar = 1.9 / (1.1 * norm_a)
-
-    def split(x: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        free = x > 0.0
-        phi = np.where(free, g, 0.0)
-        beta = np.where(free, 0.0, np.minimum(g, 0.0))
-        return phi, beta
-
-    phi, beta = split(x, g)
-    p = phi.copy()
-    for it in range(1, maxiter + 1):
-        if np.abs(phi + beta).max(initial=0.0) <= tol:
-            return x, True, it - 1
-        phit = np.where(x > 0.0, np.minimum(x / abar, phi), 0.0)
-        if beta @ beta <= gamma**2 * (phit @ phi):
-            ap = matvec(p)
-            pap = float(p @ ap)
-            if pap <= 0.0:
-                return x, False, it
-            a_cg = float(g @ p) / pap
-            pos = p > 0.0
-            a_f = float((x[pos] / p[pos]).min()) if pos.any() else np.inf
-            if a_cg <= a_f:  # conjugate gradient step
-                x = x - a_cg * p
-                g = g - a_cg * ap
-                phi, beta = split(x, g)
-                p = phi - (float(phi @ ap) / pap) * p
-            else:  # expansion step: to the boundary, then a projected free-gradient step
-                x = np.maximum(x - a_f * p, 0.0)
-                g = g - a_f * ap
-                phi, _ = split(x, g)
-                x = np.maximum(x - abar * phi, 0.0)
-                g = matvec(x) - b
-                phi, beta = split(x, g)
-                p = phi.copy()
-        else:  # proportioning step: release variables whose bound gradient pulls inwards
-            ad = matvec(beta)
-            a_p = float(g @ beta) / float(beta @ ad)
-            x = x - a_p * beta
-            g = g - a_p * ad
-            phi, beta = split(x, g)
-            p = phi.copy()
-    return x, False, maxiter
+    gp = target - dist
+    ok = dist >= dist_ok
+    gp[ok] = np.minimum(gp[ok], 0.0)
+    g = np.concatenate((gp / d, (ylo - q[wl, 1]) / d, (q[wh, 1] - yhi) / d))
+    grains, gi_gj, n = keys
+    row_keys = np.concatenate((gi_gj, n * n + 2 * grains[wl], n * n + 2 * grains[wh] + 1))
+    lam0 = warm._recall("x", row_keys) if warm is not None else None
+    c, lam = _solve(rows, g, 1e-11, lam0)
+    if c is None:
+        return False
+    if warm is not None and lam is not None:
+        warm._store("x", row_keys, lam)
+    st += c.reshape(ng, 2) * d
+    return True
 
 
 def remove_approach_velocity(
@@ -604,25 +945,30 @@ def remove_approach_velocity(
     rtol: float = 1e-10,
     max_iterations: int = 1000,
     relaxation: float = 1.5,
+    neighbours: NeighbourList | None = None,
 ) -> np.ndarray:
     """Remove the approaching normal velocity of every contact (m/s); returns new velocities.
 
     ``pairs`` (K, 2) and ``normals`` (K, 2, unit, from the second grain of a pair to the first)
     are the contacts after the step, e.g. from :class:`ContactResult`. A contact approaches when
-    u = (v_i − v_j)·n < 0; the impulse removing u is split equally (equal masses; a ``pinned``
-    grain takes none and keeps v = 0). Walls: when ``diameter`` and ``y_bounds = (y_out, y_in)``
-    are given, grains whose centre (``positions``, m, after the step) is within ``wall_gap``·d of
-    y_out + d/2 lose any velocity component below the wall's, those near y_in − d/2 any component
-    above it; the walls move with ``frame_velocity`` (2,) m/s (the centre-of-mass velocity when
-    the lines travel with it; default at rest). ``lx`` is accepted for symmetry with
-    :func:`resolve_contacts` and unused (the normals already carry the periodic geometry).
+    u = (v_i − v_j)·n < 0. Walls: when ``diameter`` and ``y_bounds = (y_out, y_in)`` are given,
+    grains whose centre (``positions``, m, after the step) is within ``wall_gap``·d of
+    y_out + d/2 may not move below the wall, those near y_in − d/2 not above it; the walls move
+    with ``frame_velocity`` (2,) m/s (the centre-of-mass velocity when the lines travel with it;
+    default at rest). ``lx`` is accepted for symmetry with :func:`resolve_contacts` and unused
+    (the normals already carry the periodic geometry). A ``pinned`` grain keeps v = 0.
 
-    Several contacts of a grain interact, so the impulses are iterated (projected Jacobi with
-    averaging, then the walls) until no contact approaches faster than ``rtol``·max|v|. If that
-    is not reached in ``max_iterations`` sweeps, the grains of the contacts still approaching are
-    stopped (v = 0) and the check repeated (it ends: stopped grains do not approach each other),
+    The new velocities are the projection of ``v`` onto the admissible set {u ≥ 0 for every
+    contact, no grain into a wall}: a perfectly inelastic, frictionless impulse along the
+    normals, equal masses (the same QP as a round of :func:`resolve_contacts`, solved by
+    :func:`_solve`). With no approaching contact the wall-clamped ``v`` is returned (a
+    separating configuration comes back unchanged bit for bit). If the QP solver fails, projected
+    Jacobi sweeps (``max_iterations``, ``relaxation``) take over, and after them the grains of
+    contacts still approaching faster than ``rtol``·max|v| are stopped (v = 0) until none is,
     so on return no contact approaches by more than that tolerance and no grain moves into a
     wall. Tangential (sliding) velocities are untouched except through this fallback.
+    ``neighbours``: a :class:`NeighbourList` with ``warm_start`` to carry the impulses from call
+    to call (see there); without it every call starts cold.
     """
     vel = np.array(v, dtype=np.float64)
     if vel.ndim != 2 or vel.shape[1] != 2:
@@ -653,35 +999,81 @@ def remove_approach_velocity(
         if high.size:
             u[high, 1] = np.minimum(u[high, 1], wall_vy)
 
+    free = vel.copy()  # before the walls: the QP projects this one
     walls(vel)
     if pr.shape[0] == 0:
         return vel
     i, j = pr[:, 0], pr[:, 1]
-    w = mobile.astype(np.float64)
-    wsum = w[i] + w[j]
-    keep = wsum > 0
-    i, j, nm, wsum = i[keep], j[keep], nm[keep], wsum[keep]
-    si, sj = w[i] / wsum, w[j] / wsum
+    keep = mobile[i] | mobile[j]
+    i, j, nm = i[keep], j[keep], nm[keep]
     speed = float(np.sqrt((vel * vel).sum(axis=1)).max())
     vtol = rtol * speed
-    for _ in range(max_iterations):
-        u = ((vel[i] - vel[j]) * nm).sum(axis=1)
-        app = u < -vtol
-        if not app.any():
-            return vel
-        ia, ja = i[app], j[app]
-        imp = u[app][:, None] * nm[app]  # remove all of the approach
-        cnt = np.bincount(ia, minlength=n) + np.bincount(ja, minlength=n)
-        sc = relaxation / np.maximum(cnt, 1)
-        sc[cnt == 1] = 1.0
-        ci = imp * si[app][:, None]
-        cj = imp * sj[app][:, None]
-        vel[:, 0] += sc * (np.bincount(ja, cj[:, 0], n) - np.bincount(ia, ci[:, 0], n))
-        vel[:, 1] += sc * (np.bincount(ja, cj[:, 1], n) - np.bincount(ia, ci[:, 1], n))
+
+    def approaching(u: np.ndarray) -> np.ndarray:
+        return ((u[i] - u[j]) * nm).sum(axis=1) < -vtol
+
+    if not approaching(vel).any():
+        return vel
+    # the QP on the grains of the contacts (the other wall grains are done: a clamp is their
+    # projection); dimensionless with the largest speed
+    grains, inv = np.unique(np.concatenate((i, j)), return_inverse=True)
+    li, lj = inv[: i.size], inv[i.size :]
+    mob = mobile[grains]
+    on_low = np.zeros(n, dtype=bool)
+    on_low[low] = True
+    on_high = np.zeros(n, dtype=bool)
+    on_high[high] = True
+    wl = np.flatnonzero(on_low[grains] & mob)
+    wh = np.flatnonzero(on_high[grains] & mob)
+    rows = _Rows(
+        grains.size,
+        li,
+        lj,
+        nm,
+        mob,
+        np.concatenate((wl, wh)),
+        np.concatenate((np.ones(wl.size), -np.ones(wh.size))),
+    )
+    v0 = free[grains] / speed
+    g = np.concatenate(
+        (
+            -((v0[li] - v0[lj]) * nm).sum(axis=1),
+            wall_vy / speed - v0[wl, 1],
+            v0[wh, 1] - wall_vy / speed,
+        )
+    )
+    row_keys = np.concatenate(
+        (i.astype(np.int64) * n + j, n * n + 2 * grains[wl], n * n + 2 * grains[wh] + 1)
+    )
+    warm = neighbours if neighbours is not None and neighbours.warm_start else None
+    lam0 = warm._recall("v", row_keys) if warm is not None else None
+    c, lam = _solve(rows, g, 1e-12, lam0)
+    if c is not None and lam is not None and warm is not None:
+        warm._store("v", row_keys, lam)
+    if c is not None:
+        vel[grains] = (v0 + c.reshape(-1, 2)) * speed
         walls(vel)
+    else:  # projected Jacobi with averaging, then the walls
+        w = mobile.astype(np.float64)
+        wsum = w[i] + w[j]
+        si, sj = w[i] / wsum, w[j] / wsum
+        for _ in range(max_iterations):
+            u = ((vel[i] - vel[j]) * nm).sum(axis=1)
+            app = u < -vtol
+            if not app.any():
+                break
+            ia, ja = i[app], j[app]
+            imp = u[app][:, None] * nm[app]  # remove all of the approach
+            cnt = np.bincount(ia, minlength=n) + np.bincount(ja, minlength=n)
+            sc = relaxation / np.maximum(cnt, 1)
+            sc[cnt == 1] = 1.0
+            ci = imp * si[app][:, None]
+            cj = imp * sj[app][:, None]
+            vel[:, 0] += sc * (np.bincount(ja, cj[:, 0], n) - np.bincount(ia, ci[:, 0], n))
+            vel[:, 1] += sc * (np.bincount(ja, cj[:, 1], n) - np.bincount(ia, ci[:, 1], n))
+            walls(vel)
     while True:  # fallback: stop the grains of contacts that still approach
-        u = ((vel[i] - vel[j]) * nm).sum(axis=1)
-        app = u < -vtol
+        app = approaching(vel)
         if not app.any():
             return vel
         vel[i[app]] = 0.0

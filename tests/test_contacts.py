@@ -257,3 +257,124 @@ def test_perfect_lattice_with_uniform_drag_stays_still_in_com_frame():
     res = resolve_contacts(pos, rel, D, lx, (0.0, ly))
     assert np.abs(res.dx).max() <= 1e-13 * np.abs(mean).max()
     assert res.converged and res.n_scaled_back == 0
+
+
+def _pile(seed=5, nx=10, ny=6):
+    """A touching hexagonal pile on the outlet wall, pushed down and sideways at random.
+
+    The box is wider than the pile (a row that closes on itself around x cannot be pushed
+    apart: the fallback would freeze it)."""
+    pos, lx, _ = _hex(nx, ny, 0.0)
+    lx += 1.5 * D
+    ly = pos[:, 1].max() + 4 * D
+    rng = np.random.default_rng(seed)
+    dx = rng.normal(size=pos.shape) * 0.004 * D
+    dx[:, 1] -= 0.01 * D
+    return pos, dx, lx, (0.0, ly)
+
+
+def test_projection_of_a_loaded_pile_is_exact_and_frictionless():
+    """Dense, redundant contacts (a touching hexagonal pile on a wall): admissible, corrections
+    along the normals only, and no pair pushed apart that needed no push (complementarity)."""
+    pos, dx, lx, yb = _pile()
+    res = resolve_contacts(pos, dx, D, lx, yb)
+    assert res.converged and res.n_scaled_back == 0 and res.n_newton >= 1
+    _check_admissible(pos, res.dx, lx, yb)
+    end = pos + res.dx
+    # one projection round: the constraints are linearised at the (wall-clamped) proposal
+    prop = pos + dx
+    prop[:, 1] = np.maximum(prop[:, 1], D / 2)
+    i, j, shift = candidate_pairs(prop, 1.05 * D, lx)
+    sep = prop[i] - prop[j]
+    sep[:, 0] -= shift
+    nrm = sep / np.sqrt((sep**2).sum(1))[:, None]
+    # the correction is Aᵀλ with λ ≥ 0 over the contacts and walls (non-negative least squares)
+    from scipy.optimize import nnls
+
+    n = len(pos)
+    cols = []
+    for a, b, nv in zip(i, j, nrm, strict=True):
+        col = np.zeros(2 * n)
+        col[2 * a : 2 * a + 2] = nv
+        col[2 * b : 2 * b + 2] = -nv
+        cols.append(col)
+    for g in res.wall_low:
+        col = np.zeros(2 * n)
+        col[2 * g + 1] = 1.0
+        cols.append(col)
+    amat = np.array(cols).T
+    corr = (end - prop).ravel() / D
+    lam, resid = nnls(amat, corr)
+    assert resid <= 1e-6 * np.abs(corr).max()
+    # and it is the nearest point of the linearised constraint set (a reference QP solver)
+    from scipy.optimize import minimize
+
+    gap = np.concatenate((D * (1 + TOL) - (sep * nrm).sum(1), np.full(len(res.wall_low), 0.0)))
+    gap[: len(i)] = np.where(
+        np.sqrt((sep**2).sum(1)) >= D * (1 - TOL / 2), np.minimum(gap[: len(i)], 0.0), gap[: len(i)]
+    )
+    gap[len(i) :] = D / 2 - prop[res.wall_low, 1]
+    ref = minimize(
+        lambda x: 0.5 * (x**2).sum(),
+        np.zeros(2 * n),
+        jac=lambda x: x,
+        constraints=[{"type": "ineq", "fun": lambda x: amat.T @ x - gap / D}],
+        method="SLSQP",
+        options={"ftol": 1e-15, "maxiter": 1000},
+    )
+    assert ref.success
+    np.testing.assert_allclose(corr, ref.x, rtol=0, atol=1e-6 * np.abs(corr).max())
+
+
+def test_velocity_projection_matches_a_reference_qp():
+    from scipy.optimize import minimize
+
+    pos, dx, lx, yb = _pile(seed=2, nx=6, ny=3)
+    res = resolve_contacts(pos, dx, D, lx, yb)
+    end = pos + res.dx
+    v = np.random.default_rng(1).normal(size=pos.shape)
+    out = remove_approach_velocity(v, end, res.pairs, res.normals, diameter=D, y_bounds=yb)
+    i, j = res.pairs.T
+    nm = res.normals
+
+    def cons(x):
+        u = x.reshape(-1, 2)
+        return np.concatenate((((u[i] - u[j]) * nm).sum(1), u[res.wall_low, 1]))
+
+    ref = minimize(
+        lambda x: 0.5 * ((x - v.ravel()) ** 2).sum(),
+        v.ravel(),
+        jac=lambda x: x - v.ravel(),
+        constraints=[{"type": "ineq", "fun": cons}],
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    assert ref.success
+    np.testing.assert_allclose(out.ravel(), ref.x, atol=1e-6 * np.abs(v).max())
+
+
+def test_warm_start_agrees_with_cold_and_reset_restores_the_cold_bits():
+    pos, dx, lx, yb = _pile(seed=7)
+    warm = NeighbourList(D, lx, warm_start=True)
+    cold_nl = NeighbourList(D, lx)
+    rng = np.random.default_rng(8)
+    v = rng.normal(size=pos.shape)
+    for _ in range(6):
+        a = resolve_contacts(pos, dx, D, lx, yb, neighbours=warm)
+        b = resolve_contacts(pos, dx, D, lx, yb, neighbours=cold_nl)
+        assert a.converged and b.converged
+        np.testing.assert_allclose(a.dx, b.dx, rtol=0, atol=1e-9 * D)
+        end = pos + a.dx
+        va = remove_approach_velocity(
+            v, end, a.pairs, a.normals, diameter=D, y_bounds=yb, neighbours=warm
+        )
+        vb = remove_approach_velocity(v, end, a.pairs, a.normals, diameter=D, y_bounds=yb)
+        np.testing.assert_allclose(va, vb, rtol=0, atol=1e-8 * np.abs(v).max())
+        pos = end
+        pos[:, 0] %= lx
+        dx = rng.normal(size=pos.shape) * 0.004 * D
+        dx[:, 1] -= 0.01 * D
+    warm.reset()
+    a = resolve_contacts(pos, dx, D, lx, yb, neighbours=warm)
+    b = resolve_contacts(pos, dx, D, lx, yb, neighbours=NeighbourList(D, lx, warm_start=True))
+    assert np.array_equal(a.dx, b.dx)
