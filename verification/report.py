@@ -78,7 +78,7 @@ PRESETS = {
         grains=16,
         realizations=2,
         porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
-        max_steps=3000,
+        max_steps=2000,
     ),
     "paper": Preset(
         "paper",
@@ -144,8 +144,38 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
             "runs": len(summaries),
             "wall_time_s": float(sum(s["wall_time_s"] for s in summaries)),
             "touching_pairs_mean": float(np.mean([s["touching_pairs"] for s in summaries])),
+            **_line_crowding(
+                config.with_overrides({"network.porosity": phi}),
+                [run_folder(out, phi, s) for s in seeds],
+            ),
         }
     return stats
+
+
+def _line_crowding(config: SimulationConfig, folders: list[Path]) -> dict:
+    """Fractions of grains whose centres lie within 2d of the inlet / outlet line (final state).
+
+    For the initial lattice both are about 2d/Ly; a larger value shows grains piled on a line.
+    """
+    d = config.grains.diameter
+    _, ly = config.box
+    top, bottom = [], []
+    for f in folders:
+        y = _final_positions(f)[:, 1]
+        top.append(float(np.mean(y > ly - 2 * d)))
+        bottom.append(float(np.mean(y < 2 * d)))
+    start = [float(np.mean(y0 > ly - 2 * d)) for y0 in [_initial_y(config)]]
+    return {
+        "near_inlet_fraction": float(np.mean(top)),
+        "near_outlet_fraction": float(np.mean(bottom)),
+        "near_line_fraction_initial": start[0],
+    }
+
+
+def _initial_y(config: SimulationConfig) -> np.ndarray:
+    from porenet.lattice import regularized_random_network
+
+    return regularized_random_network(config.network, config.grains.diameter)[0][:, 1]
 
 
 def build_report(
@@ -414,13 +444,21 @@ def _markdown(
         "![kappa vs porosity](kappa_p.png)",
         "",
         _md_table(
-            ["φ", "κ_macro/κ0", "± s.e.", "runs steady"],
+            [
+                "φ",
+                "κ_macro/κ0",
+                "± s.e.",
+                "runs steady",
+                "grains ≤ 2d from inlet / outlet line (at start)",
+            ],
             [
                 [
                     f"{p:.2f}",
                     v["kappa_ratio_mean"],
                     v["kappa_ratio_se"],
                     f"{v['steady']}/{v['runs']}",
+                    f"{v['near_inlet_fraction']:.2f} / {v['near_outlet_fraction']:.2f} "
+                    f"({v['near_line_fraction_initial']:.2f})",
                 ]
                 for p, v in kstats.items()
             ],
@@ -500,6 +538,29 @@ def _discussion(preset, peaks, fit, kstats) -> str:
             + ", ".join(f"{p:.2f}" for p in not_steady)
             + "; their statistics describe the state at the cap."
         )
+    crowd = {
+        p: v
+        for p, v in kstats.items()
+        if v["near_inlet_fraction"] > 1.5 * v["near_line_fraction_initial"] + 0.02
+    }
+    if crowd:
+        parts.append(
+            "Grains pile up against the inlet (upstream) line: the fraction of grains within 2d of it "
+            "grows from its initial value to "
+            + ", ".join(f"{v['near_inlet_fraction']:.2f} at φ = {p:.2f}" for p, v in crowd.items())
+            + ". This follows from the boundary rule we adopted (DESIGN §3.8): the lines travel with "
+            "the centre of mass, so grains that feel less drag than the average (sheltered in dense "
+            "clusters) drift upstream in that frame until the inlet line holds them, and close-packed "
+            "(hexagonal) patches form there. Their 0°/60°/120° contacts weigh on the angle histograms. "
+            "The paper does not describe its inlet and outlet rows in enough detail to tell whether its "
+            "runs had the same pile-up; its Fig. 6 images are not in the source we have."
+        )
+    parts.append(
+        "Steady state: with frictionless contacts and frictionless lines, grains can keep sliding along "
+        "a line or along one another in x (x is periodic), so the displacement criterion may not be met "
+        "before the step cap even when the pattern no longer changes statistically. Where runs hit the "
+        "cap, the κ time series in `timeseries.csv` of each run folder shows whether κ_macro had settled."
+    )
     parts.append(
         f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
         f"against the paper's a = {PAPER['a']}, b = {PAPER['b']}; the porosity where "
