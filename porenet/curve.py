@@ -38,7 +38,6 @@ import functools
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from porenet.errors import InputError
+from porenet.io import atomic_open
 
 SCHEMA = "porenet.permeability_curve"
 SCHEMA_VERSION = 1
@@ -514,19 +514,9 @@ def write_curve(path: str | os.PathLike[str], data: Mapping[str, Any]) -> Path:
     """Validate a curve document and write it as JSON atomically (temp file + rename)."""
     p = Path(path)
     validate_curve_dict(dict(data), str(p))
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(p, "w") as fh:
+        json.dump(data, fh, indent=2)
+        fh.write("\n")
     return p
 
 

@@ -33,13 +33,13 @@ joins pores on opposite sides of the box (its drawn length is not its ``throat.l
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from porenet.errors import InputError, require
+from porenet.io import write_npz_atomic
 
 EXPORT_FORMAT = "porenet.openpnm_export"
 EXPORT_VERSION = 1
@@ -154,23 +154,7 @@ def export_openpnm(
     }
     if pos is not None:
         arrays["network.grain_coords"] = pos
-    return _savez_atomic(Path(path), arrays)
-
-
-def _savez_atomic(path: Path, arrays: dict[str, np.ndarray]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_npz_atomic(path, **arrays)
 
 
 def resolve_export(path: str | os.PathLike[str]) -> float:

@@ -20,11 +20,11 @@ import hashlib
 import json
 import os
 import platform
+import secrets
 import sys
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -32,39 +32,43 @@ from porenet.errors import InputError
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` if the block succeeds."""
+def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO]:
+    """Open a temporary file beside ``path`` for writing; on success fsync it and rename it
+    onto ``path``; on any failure remove it, leaving a previous ``path`` untouched.
+
+    The file is created with mode 0o666 so the umask decides its permissions (``mkstemp``
+    would force 0600). This is the project's one implementation of atomic writes.
+    """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{target.name}.", suffix=suffix or target.suffix, dir=target.parent
-    )
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp = target.parent / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
-        yield tmp_path
-        os.replace(tmp_path, target)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+        text = {} if "b" in mode else {"encoding": "utf-8"}
+        with os.fdopen(fd, mode, **text) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
+    with atomic_open(path, "w") as fh:
+        fh.write(text)
     return Path(path)
 
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
-    return write_text_atomic(
-        path, json.dumps(data, indent=2, sort_keys=False, default=_jsonable) + "\n"
-    )
+    return write_text_atomic(path, json.dumps(data, indent=2, default=_jsonable) + "\n")
 
 
 def write_npz_atomic(path: str | Path, **arrays: Any) -> Path:
-    with atomic_path(path, suffix=".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+    with atomic_open(path, "wb") as fh:
+        np.savez(fh, **arrays)
     return Path(path)
 
 

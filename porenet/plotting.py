@@ -10,7 +10,6 @@ diameters in metres (axes are labelled in µm), angles in degrees.
 from __future__ import annotations
 
 import os
-import secrets
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from porenet.analysis import (
     histogram_peaks,
 )
 from porenet.errors import InputError, require
+from porenet.io import atomic_open
 
 __all__ = [
     "plot_configuration",
@@ -53,22 +53,9 @@ def save_figure_atomic(fig: Figure, path: str | os.PathLike[str], dpi: float = 1
     The parent directory is created if needed. On failure the temporary file is removed and the
     previous content of ``path`` (if any) is left untouched.
     """
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    # os.open with mode 0o666 lets the umask decide the permissions (mkstemp would force 0600)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return out
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi)
+    return Path(path)
 
 
 # --------------------------------------------------------------------------------------------

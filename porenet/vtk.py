@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import base64
 import os
-import secrets
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
@@ -42,6 +41,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from porenet.errors import InputError, require
+from porenet.io import write_text_atomic
 
 __all__ = ["write_network_vtp"]
 
@@ -110,26 +110,6 @@ def _data_array(name: str, a: np.ndarray, encoding: str, indent: str) -> str:
         header = np.uint64(len(raw)).astype("<u8").tobytes()
         body = base64.b64encode(header + raw).decode("ascii")
     return f"{head}>\n{indent}  {body}\n{indent}</DataArray>\n"
-
-
-def _atomic_write_text(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    # mode 0o666 lets the umask decide the permissions (mkstemp would force 0600)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
 
 
 def write_network_vtp(
@@ -251,4 +231,4 @@ def write_network_vtp(
     out.append(_data_array("offsets", 2 * np.arange(1, e + 1, dtype=np.int64), enc, ind + "  "))
     out.append("      </Lines>\n")
     out.append("    </Piece>\n  </PolyData>\n</VTKFile>\n")
-    return _atomic_write_text(Path(path), "".join(out))
+    return write_text_atomic(Path(path), "".join(out))
