@@ -315,7 +315,7 @@ class PressureSolver:
         backend: str = "petsc",
         rtol: float = 1e-12,
         pc: str = "cholesky",
-        refresh_iterations: int = 10,
+        refresh_iterations: int = 25,
         max_iterations: int = 5000,
     ) -> None:
         require(
@@ -512,7 +512,14 @@ class PressureSolver:
             if self._refresh_next:
                 self._refresh_preconditioner(st, data)
                 refreshed = True
-            self._ksp.setTolerances(rtol=_ROUNDOFF, atol=atol, max_it=self.max_iterations)
+            # a lagged preconditioner gets a short leash: once it needs several times the refresh
+            # threshold (e.g. after the pores were renumbered) a rebuild is cheaper than CG
+            max_it = (
+                self.max_iterations
+                if refreshed
+                else min(self.max_iterations, 4 * self.refresh_iterations)
+            )
+            self._ksp.setTolerances(rtol=_ROUNDOFF, atol=atol, max_it=max_it)
             self._x.array[:] = self._pressure
             try:
                 self._ksp.solve(self._b, self._x)
