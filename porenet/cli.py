@@ -128,7 +128,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from porenet.sweep import parse_porosities, run_sweep, tasks_for
+    from porenet.sweep import mpi_comm, parse_porosities, run_sweep, tasks_for
 
     config = _config_from_args(args)
     tasks = tasks_for(
@@ -138,6 +138,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         first_seed=args.first_seed,
     )
     results = run_sweep(config, tasks, jobs=args.jobs)
+    comm = mpi_comm()
+    if comm is not None and comm.Get_rank() != 0:
+        return 0  # under mpirun only rank 0 reports
     summary = {
         "runs": len(results),
         "out": str(args.out),

@@ -105,7 +105,7 @@ def run_sweep(
     """Run all tasks; under MPI with more than one rank, rank r takes tasks r, r+size, …"""
     for t in tasks:  # validate every configuration before starting anything
         config.with_overrides({"network.porosity": t.porosity, "network.seed": t.seed})
-    comm = _mpi_comm()
+    comm = mpi_comm()
     if comm is not None and comm.Get_size() > 1:
         mine = tasks[comm.Get_rank() :: comm.Get_size()]
         results = [run_task(config, t) for t in mine]
@@ -143,7 +143,7 @@ def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:
     )
 
 
-def _mpi_comm():
+def mpi_comm():
     """The MPI world communicator when launched by mpirun with more than one rank, else None."""
     launched = any(k in os.environ for k in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"))
     if not launched:

@@ -70,3 +70,50 @@ def test_tiny_report_end_to_end(tmp_path):
     assert set(numbers["peaks"]) == {"0.57", "0.71", "0.8"}
     assert {"a", "b", "a_err", "b_err", "phi_divergence"} <= set(numbers["fit"])
     assert "## Comparison with the paper" in text and "## Provenance" in text
+
+
+@pytest.mark.mpi
+def test_sweep_under_mpirun_spreads_runs_over_ranks(tmp_path):
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    launcher = Path(sys.executable).with_name("mpiexec")
+    launcher = str(launcher) if launcher.exists() else shutil.which("mpirun")
+    if launcher is None:
+        pytest.skip("no MPI launcher on this machine")
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    cmd = [
+        launcher,
+        "-n",
+        "2",
+        sys.executable,
+        "-m",
+        "porenet.cli",
+        "sweep",
+        "--porosity",
+        "0.6,0.75",
+        "--realizations",
+        "2",
+        "--grains",
+        "6",
+        "--max-steps",
+        "5",
+        "--out",
+        str(tmp_path),
+        "--json",
+    ]
+    out = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=300, env=env, check=True
+    ).stdout
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    assert len(lines) == 1  # rank 0 only
+    assert json.loads(lines[0])["finished"] == 4
+    provs = [
+        json.loads((run_folder(tmp_path, p, s) / "provenance.json").read_text())
+        for p in (0.6, 0.75)
+        for s in (1, 2)
+    ]
+    assert len(provs) == 4
