@@ -1,4 +1,6 @@
-"""Command line: ``stokes-cell solve`` (channel cell) and ``stokes-cell array`` (simple cubic).
+"""Command line: ``stokes-cell solve`` (channel cell), ``array`` (simple cubic), and the studies
+``sweep``, ``gap-study``, ``length-study`` (:mod:`stokes_cell.sweep`), ``darcy``, ``reynolds``
+(:mod:`stokes_cell.navier_stokes`).
 
 User errors print ``error: <message>`` on stderr and exit with status 2 (no traceback, no
 output file). Solver failures exit with status 1.
@@ -52,7 +54,187 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--solid-fraction", type=float, required=True, help="c in (0, pi/6)")
     a.add_argument("--L", type=float, default=1e-4, help="cube side, m")
     common(a)
+
+    from stokes_cell import sweep as sw
+
+    def study(sp, gaps_default):
+        sp.add_argument("--out", required=True, help="study folder (cache, points, results)")
+        sp.add_argument("--h0", type=float, default=sw.DEFAULT_H0, help="coarsest h (rel. d)")
+        sp.add_argument("--ratio", type=float, default=sw.DEFAULT_RATIO, help="mesh ratio r")
+        sp.add_argument("--levels", type=int, default=sw.DEFAULT_LEVELS, help="meshes (>= 3)")
+        sp.add_argument(
+            "--gap",
+            type=float,
+            nargs="+",
+            default=list(gaps_default),
+            help="contact gaps eps (two: extrapolated to eps -> 0)",
+        )
+        sp.add_argument("--rtol", type=float, default=1e-8, help="MINRES relative tolerance")
+        sp.add_argument("--solver", choices=("iterative", "direct"), default="iterative")
+        sp.add_argument("--amg", choices=("auto", "gamg", "hypre"), default="auto")
+        sp.add_argument(
+            "--h0-width-scaling",
+            type=float,
+            default=sw.DEFAULT_H0_WIDTH_SCALING,
+            help="below this w/d, h0 is scaled by (w/d)/value (0: off)",
+        )
+        sp.add_argument(
+            "--target-error",
+            type=float,
+            default=None,
+            help="adaptive: add mesh levels at a point until rel_error <= this",
+        )
+        sp.add_argument("--max-levels", type=int, default=4, help="adaptive: at most this many")
+        sp.add_argument("--full-cell", action="store_true", help="no symmetry reduction")
+        sp.add_argument("--verbose", action="store_true", help="one line per solve")
+
+    def eps_source(sp):
+        sp.add_argument(
+            "--gap-study",
+            default=None,
+            help="gap_study.json giving the eps order (default: OUT/gap_study.json)",
+        )
+        sp.add_argument(
+            "--eps-order", type=float, default=None, help="eps order instead of the gap study's"
+        )
+
+    sw_ = sub.add_parser("sweep", help="kappa(w/d) with mesh and gap error bars (resumable)")
+    sw_.add_argument("--w-over-d", default="1.02:3.0", help="LO:HI (geometric in w/d - 1)")
+    sw_.add_argument("--points", type=int, default=sw.DEFAULT_SWEEP_POINTS)
+    sw_.add_argument("--length-over-width", type=float, default=1.0, help="l_cell / w")
+    sw_.add_argument("--curve", default=None, help="write the curve file (porenet schema) here")
+    study(sw_, sw.DEFAULT_SWEEP_GAPS)
+    eps_source(sw_)
+
+    g = sub.add_parser("gap-study", help="kappa(eps) and its order as eps -> 0")
+    g.add_argument("--w-over-d", type=float, nargs="+", default=list(sw.GAP_STUDY_W))
+    g.add_argument("--sweep-gap", type=float, nargs=2, default=list(sw.DEFAULT_SWEEP_GAPS))
+    study(g, sw.GAP_STUDY_GAPS)
+
+    ls = sub.add_parser("length-study", help="kappa for several l_cell/w")
+    ls.add_argument("--w-over-d", type=float, nargs="+", default=list(sw.LENGTH_STUDY_W))
+    ls.add_argument("--length-over-width", type=float, nargs="+", default=list(sw.LENGTH_STUDY_L))
+    study(ls, sw.DEFAULT_SWEEP_GAPS)
+    eps_source(ls)
+
+    dc = sub.add_parser("darcy", help="U against dp at fixed w/d (the paper's Darcy check)")
+    dc.add_argument("--w-over-d", type=float, default=1.5)
+    dc.add_argument("--gap", type=float, default=DEFAULT_GAP)
+    dc.add_argument("--mesh-size", type=float, default=0.25)
+    dc.add_argument("--dp", type=float, nargs="+", default=list(sw.DARCY_DPS))
+    dc.add_argument("--out", default=None, help="write the result JSON here")
+
+    rn = sub.add_parser("reynolds", help="Navier-Stokes kappa_apparent(Re) (Newton)")
+    rn.add_argument("--w-over-d", type=float, default=1.5)
+    rn.add_argument("--gap", type=float, default=DEFAULT_GAP)
+    rn.add_argument("--mesh-size", type=float, default=0.3)
+    rn.add_argument("--re", type=float, nargs="+", default=list(sw.DEFAULT_RE))
+    rn.add_argument("--out", default=None, help="write the result JSON here")
+
+    sl = sub.add_parser("slices", help="|u|/U in x-z planes (the paper's Fig. 4)")
+    sl.add_argument("--w-over-d", type=float, default=1.05)
+    sl.add_argument("--gap", type=float, default=0.01)
+    sl.add_argument("--mesh-size", type=float, default=0.12)
+    sl.add_argument("--heights", type=float, nargs="+", default=[0.25, 0.5, 0.75])
+    sl.add_argument("--n", type=int, default=81, help="grid points per direction")
+    sl.add_argument("--out", default=None, help="write the result JSON here")
     return p
+
+
+def _study_config(args):
+    from stokes_cell.sweep import StudyConfig
+
+    return StudyConfig(
+        h0=args.h0,
+        ratio=args.ratio,
+        levels=args.levels,
+        symmetry=not args.full_cell,
+        solver=args.solver,
+        rtol=args.rtol,
+        amg=args.amg,
+        h0_width_scaling=args.h0_width_scaling or None,
+        target_error=args.target_error,
+        max_levels=args.max_levels,
+    ).validate()
+
+
+def _eps_model(args, gaps):
+    from pathlib import Path
+
+    from stokes_cell.sweep import EpsModel, load_eps_model
+
+    if len(gaps) < 2:
+        return None
+    if args.eps_order is not None:
+        return EpsModel(order=args.eps_order, source="command line").validate()
+    path = Path(args.gap_study) if args.gap_study else Path(args.out) / "gap_study.json"
+    return load_eps_model(path).validate()
+
+
+def _run_study(args) -> dict:
+    from stokes_cell import sweep as sw
+
+    cfg = _study_config(args)
+    if args.command == "sweep":
+        lo, hi = sw.parse_range(args.w_over_d)
+        ws = [lo] if lo == hi else sw.sweep_points(lo, hi, args.points)
+        eps = _eps_model(args, args.gap)
+        recs = sw.run_sweep(
+            args.out, ws, args.gap, cfg, eps, args.length_over_width, verbose=args.verbose
+        )
+        out = {"points": len(recs), "max_rel_error": max(r["rel_error"] for r in recs)}
+        if args.curve:
+            from porenet.curve import write_curve
+
+            gap_doc = None
+            if eps is not None and eps.source == "gap_study":
+                gp = args.gap_study or str(sw.Path(args.out) / "gap_study.json")
+                gap_doc = sw.read_json(sw.Path(gp))
+            doc = sw.curve_document(recs, gap_doc=gap_doc, length_over_width=args.length_over_width)
+            if sw._rank0():
+                write_curve(args.curve, doc)
+            out.update(curve=args.curve, kappa0_over_d2=doc["kappa0_over_d2"])
+        return out
+    if args.command == "gap-study":
+        doc = sw.gap_study(
+            args.out, cfg, args.w_over_d, args.gap, args.sweep_gap, verbose=args.verbose
+        )
+        return {"eps_model": doc["eps_model"], "file": str(sw.Path(args.out) / "gap_study.json")}
+    eps = _eps_model(args, args.gap)
+    doc = sw.length_study(
+        args.out,
+        cfg,
+        eps,
+        args.w_over_d,
+        args.length_over_width,
+        args.gap,
+        verbose=args.verbose,
+    )
+    return {"rows": doc["rows"]}
+
+
+def _run_ns(args) -> dict:
+    from stokes_cell import navier_stokes as ns
+    from stokes_cell.geometry import CellParams, MeshParams
+
+    cell = CellParams(w_over_d=args.w_over_d, gap=args.gap, symmetry=True).validate()
+    mesh = MeshParams(h=args.mesh_size).validate()
+    if args.command == "darcy":
+        out = ns.darcy_study(cell, args.dp, mesh)
+    elif args.command == "slices":
+        out = ns.velocity_slices(cell, mesh, args.heights, args.n)
+    else:
+        out = ns.reynolds_study(cell, args.re, mesh)
+    if args.out:
+        from pathlib import Path
+
+        from stokes_cell.sweep import _rank0, atomic_write_json
+
+        if _rank0():
+            atomic_write_json(Path(args.out), out)
+    if args.command == "slices":  # the grids are large: print the summary only
+        return {k: v for k, v in out.items() if k not in ("planes", "x_over_d", "z_over_d")}
+    return out
 
 
 def _run(args) -> dict:
@@ -118,7 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     try:
-        out = _run(args)
+        if args.command in ("sweep", "gap-study", "length-study"):
+            out = _run_study(args)
+        elif args.command in ("darcy", "reynolds", "slices"):
+            out = _run_ns(args)
+        else:
+            out = _run(args)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -128,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     from stokes_cell._dolfinx import MPI
 
     if MPI.COMM_WORLD.rank == 0:
-        if args.json:
+        if args.command not in ("solve", "array"):
+            print(json.dumps(out, default=float, indent=1))
+        elif args.json:
             print(json.dumps(out, default=float))
         else:
             _print_text(args.command, out)

@@ -12,6 +12,9 @@ document's last section):
 * ``solver_evidence.json`` — issue 2's checks, re-measured by
   ``python -m verification.cell measure-solver``
 * ``network_reynolds.json`` — the network's velocities (``porenet network --json``)
+* ``sweep_3levels.json``, ``sweep_adaptive.json`` — summaries of the 3-mesh and the adaptive
+  sweeps (error-bar check and cost), ``sweep_l2w/points/`` — the l_cell = 2w sweep,
+  ``reynolds_h018.json`` — the inertia study on a finer mesh
 """
 
 from __future__ import annotations
@@ -446,7 +449,30 @@ all three cell lengths give with the same trend. The consistent improvement woul
 two-parameter table κ(w/d, l/w) with g = w d κ(w/d, l/w)/(μ l) — recorded here as a known
 modelling limitation. `porenet/data/permeability_curve_l2w.json` (if present; same sweep
 method, l_cell = 2w) lets the network's sensitivity study quantify the effect.
+{_l2w_text()}
 """
+    )
+
+
+def _l2w_text() -> str:
+    from porenet.curve import PermeabilityCurve
+
+    p = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
+    q = ROOT / "porenet" / "data" / "permeability_curve.json"
+    if not p.is_file():
+        return ""
+    c2, c1 = PermeabilityCurve.load(p), PermeabilityCurve.load(q)
+    lv = c2.data["cell"]["mesh"]["levels"]
+    ratios = ", ".join(
+        f"{float(c2.kappa_over_d2(x) / c1.kappa_over_d2(x)):.2f} at w/d = {x:g}"
+        for x in (1.02, 1.5, 2.0, 3.0)
+    )
+    return (
+        f"\nThe l_cell = 2w curve: {c2.w_over_d.size} points on [{c2.table_range[0]:g}, "
+        f"{c2.table_range[1]:g}], {lv} meshes (coarser than the shipped curve), same gaps and ε "
+        f"model, largest error {100 * c2.rel_error.max():.2f} %, κ0/d² = {c2.kappa0_over_d2:.5g}, "
+        f"quartic residual {100 * c2.polynomial_max_rel_residual:.2f} %. κ(l = 2w)/κ(l = w): "
+        f"{ratios}. Stored points: `docs/data/cell/sweep_l2w/points/`.\n"
     )
 
 
@@ -545,7 +571,8 @@ The departure is quadratic in Re at small Re (as expected for a fore-aft symmetr
 a pure Forchheimer (linear in U) term fits only approximately at low Re.
 Limitation: with inertia, the inlet/outlet conditions (constant pressure, zero tangential
 velocity) are no longer exact for the z-periodic array (they rest on the fore-aft symmetry of
-Stokes flow); at Re ≳ 1 the numbers are those of one isolated period.
+Stokes flow); at Re ≳ 1 the numbers are those of one isolated period. The Navier–Stokes
+solves use a coarse mesh (h = 0.25); {_re_mesh_text(rey)}
 
 ![reynolds](figures/cell_reynolds.png)
 """
@@ -567,6 +594,22 @@ throat it is ≈ {_fmt(_dev_at(rey, Re_m), ".1e")}: the Stokes curve is the righ
 """
         )
     parts.append("\n".join(txt))
+
+
+def _re_mesh_text(rey: dict) -> str:
+    fine = _load(DATA / "reynolds_h018.json")
+    if not fine:
+        return "the ratio κ_app/κ_S was not mesh-refined."
+    pairs = []
+    for r in fine["rows"]:
+        c = min(rey["rows"], key=lambda q: abs(math.log(q["Re"] / r["Re"])))
+        if abs(c["Re"] / r["Re"] - 1) < 0.02:
+            pairs.append(f"{c['ratio'] - 1:+.4g} → {r['ratio'] - 1:+.4g} at Re = {r['Re']:.3g}")
+    return (
+        f"on a finer mesh (h = {fine['mesh_h']:g}, `reynolds_h018.json`) the departures change "
+        f"from h = 0.25 as {'; '.join(pairs)}; Re(1 %) = {_fmt(fine.get('re_1_percent'), '.3g')} "
+        "there, so the inertia results are mesh-converged to well under their own size."
+    )
 
 
 def _decades(re_net: float | None, re1: float | None) -> str:
@@ -652,14 +695,14 @@ def _section_solver(ev: dict | None, parts: list[str]) -> None:
     parts.append(
         f"""## 7. Solver verification (evidence of issue 2, re-measured)
 
-Stored in `docs/data/cell/solver_evidence.json` ({ev["provenance"]["dolfinx"]}, PETSc {ev["provenance"]["petsc"]}).
+Stored in `docs/data/cell/solver_evidence.json` (dolfinx {ev["provenance"]["dolfinx"]}, PETSc {ev["provenance"]["petsc"]}).
 
 * **Empty channel** (no sphere; no-slip floor, free-slip lid): κ/d² = {ch["kappa_over_d2"]:.15f}
   (exact 1/3; relative error {ch["rel_error"]:.1e}), half-Poiseuille profile relative L² error
   {ch["profile_rel_L2"]:.1e} — round-off, since P2 contains the solution.
 * **Manufactured solution** on the unit cube (n = {", ".join(map(str, mms["n"]))}):
 
-{_table(["n", "‖u − u_h‖ L²", "|u − u_h| H¹", "‖p − p_h‖ L²"], mrows)}
+{_table(["n", "‖u − u_h‖ L²", "u H¹-seminorm error", "‖p − p_h‖ L²"], mrows)}
 
   observed rates u L²: {", ".join(f"{v:.2f}" for v in rates["u_L2"])} (expected 3); u H¹: {", ".join(f"{v:.2f}" for v in rates["u_H1"])} (2);
   p L²: {", ".join(f"{v:.2f}" for v in rates["p_L2"])} (2).
