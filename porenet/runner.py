@@ -1,8 +1,14 @@
 """Run folders: start, checkpoint, resume, finish (the glue between Simulation and disk).
 
-``start_run`` refuses a folder that already holds a run (use ``resume_run``); ``resume_run``
-continues from ``checkpoint.npz`` and gives the same result as an uninterrupted run. Ctrl-C
-writes a checkpoint and returns cleanly with status ``interrupted``.
+``start_run`` refuses a folder that already holds a run (use ``resume_run``).
+
+Checkpoints are written every ``run.checkpoint_every`` steps (and at step 0), atomically, and
+only there: the pressure solver is rebuilt at exactly those steps, so a run resumed from a
+checkpoint repeats the uninterrupted run bit for bit. When a run stops elsewhere (the step cap,
+the steady state, or Ctrl-C), its current state is saved in ``state_final.npz`` and
+``summary.json`` (status ``step cap``, ``steady`` or ``interrupted``) and ``resume_run``
+continues from the last checkpoint, recomputing at most ``checkpoint_every − 1`` steps, so
+the result is still identical to an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -144,7 +150,7 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
         if progress is not None:
             progress.close()
     wall = time.perf_counter() - t0
-    write_checkpoint(sim, out)
+    # checkpoint.npz is only ever written at multiples of checkpoint_every (see module docstring)
     summary = finish(
         sim, out, status=status, wall_time=wall, steps_this_session=sim.state.step - start_step
     )

@@ -172,3 +172,27 @@ def test_cli_run_resume_show_export(tmp_path, capsys):
     assert (out / "network.vtp").is_file() and shown["steps"] == 20
     assert porenet_main(["export", str(out)]) == 0
     assert (out / "network_openpnm.npz").is_file()
+
+
+def test_interrupt_and_off_checkpoint_cap_still_resume_identically(tmp_path):
+    """Ctrl-C at step 33 and a cap at 47 (neither a checkpoint step) then resume to 60."""
+    cfg = small_config()
+    start_run(cfg, tmp_path / "full", progress=None)
+
+    class CtrlC:
+        def __call__(self, sim, diag):
+            if sim.state.step == 33:
+                raise KeyboardInterrupt
+
+        def close(self):
+            pass
+
+    interrupted = start_run(cfg, tmp_path / "part", progress=CtrlC())
+    assert interrupted["status"] == "interrupted" and interrupted["steps"] == 33
+    assert resume_run(tmp_path / "part", progress=None, max_steps=47)["steps"] == 47
+    resumed = resume_run(tmp_path / "part", progress=None, max_steps=60)
+    assert resumed["steps"] == 60
+    a = np.load(tmp_path / "full" / "state_final.npz")
+    b = np.load(tmp_path / "part" / "state_final.npz")
+    np.testing.assert_array_equal(a["positions"], b["positions"])
+    np.testing.assert_array_equal(a["velocities"], b["velocities"])
