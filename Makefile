@@ -41,6 +41,11 @@ bench: setup
 report: setup
 	$(PY) -m verification report --preset $(PRESET)
 
+# The cell study behind porenet/data/permeability_curve.json (long: about 25 min on 2 cores).
+curve: setup
+	mpirun -n 2 .venv/bin/stokes-cell gap-study --out out/cell
+	mpirun -n 2 .venv/bin/stokes-cell sweep --out out/cell --levels 4 --curve porenet/data/permeability_curve.json
+
 verify: setup
 	$(PY) -m verification cell
 
