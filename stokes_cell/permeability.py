@@ -378,3 +378,31 @@ def write_fields(pb: StokesProblem, path: str) -> None:
         os.replace(tmp_h5, final_h5)
         os.replace(tmp, path)
     mesh.comm.barrier()
+
+
+def manufactured_errors(n: int, degree: int = 2, comm=None) -> dict[str, float]:
+    """Errors of the Taylor–Hood solve of the manufactured solution on an n×n×n unit cube.
+
+    Solved with the block-preconditioned MINRES at rtol 1e-12 (so the discretization error
+    dominates); returns the dict of :func:`stokes_cell.problem.errors` (velocity L² and H¹,
+    pressure L²). Used by the convergence-rate test and the verification document.
+    """
+    from stokes_cell.geometry import create_box_mesh
+    from stokes_cell.problem import errors, manufactured_problem, translation_near_nullspace
+
+    cm = create_box_mesh(n, comm=comm)
+    pb, ue, pe = manufactured_problem(cm, mu=1.0, degree=degree)
+    A, P = assemble_operator(pb)
+    b = assemble_rhs(pb)
+    xu = A.getNestSubMatrix(0, 0).createVecRight()
+    xp = A.getNestSubMatrix(0, 1).createVecRight()
+    x = dx.PETSc.Vec().createNest([xu, xp])
+    nns = translation_near_nullspace(pb, A.getNestSubMatrix(0, 0))
+    solver = BlockSolver(A, P, SolverParams(rtol=1e-12), near_nullspace=nns)
+    try:
+        solver.solve(b, x)
+    finally:
+        solver.destroy()
+    dx.vec_to_function(xu, pb.u)
+    dx.vec_to_function(xp, pb.p)
+    return errors(pb, ue, pe)

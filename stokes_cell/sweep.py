@@ -37,9 +37,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -49,6 +47,8 @@ from typing import Any
 import numpy as np
 
 from porenet.errors import InputError
+from porenet.io import git_commit
+from porenet.io import write_json_atomic as atomic_write_json
 
 #: Roache's safety factor for a three-grid study with observed order
 GCI_FS = 1.25
@@ -199,21 +199,6 @@ def parse_range(text: str) -> tuple[float, float]:
 # file helpers
 
 
-def atomic_write_json(path: Path, data: Any) -> None:
-    """Write JSON to a temporary file in the same folder and rename it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1, default=float)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def read_json(path: Path) -> Any | None:
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
@@ -245,24 +230,6 @@ def provenance() -> dict[str, Any]:
         out["gmsh"] = "unknown"
     out["commit"] = git_commit()
     return out
-
-
-def git_commit() -> str:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        c = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        ).stdout.strip()
-        return c + ("+dirty" if dirty else "") if c else "unknown"
-    except (OSError, subprocess.SubprocessError):  # pragma: no cover
-        return "unknown"
 
 
 # --------------------------------------------------------------------------------------------

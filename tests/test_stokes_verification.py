@@ -14,22 +14,16 @@ from stokes_cell.geometry import (  # noqa: E402
     ArrayParams,
     CellParams,
     MeshParams,
-    create_box_mesh,
 )
 from stokes_cell.permeability import (  # noqa: E402
     darcy_check,
     hasimoto_K,
     make_cell_solver,
+    manufactured_errors,
     solve_array,
     solve_cell,
 )
-from stokes_cell.problem import (  # noqa: E402
-    assemble_operator,
-    assemble_rhs,
-    errors,
-    manufactured_problem,
-)
-from stokes_cell.solvers import BlockSolver, SolverParams  # noqa: E402
+from stokes_cell.solvers import SolverParams  # noqa: E402
 
 ufl = dx.ufl
 DIRECT = SolverParams(method="direct")
@@ -65,29 +59,10 @@ def test_empty_channel_half_poiseuille_exact():
         cs.destroy()
 
 
-def _mms_errors(n: int) -> dict[str, float]:
-    cm = create_box_mesh(n)
-    pb, ue, pe = manufactured_problem(cm, mu=1.0, degree=2)
-    A, P = assemble_operator(pb)
-    b = assemble_rhs(pb)
-    xu = A.getNestSubMatrix(0, 0).createVecRight()
-    xp = A.getNestSubMatrix(0, 1).createVecRight()
-    x = dx.PETSc.Vec().createNest([xu, xp])
-    from stokes_cell.problem import translation_near_nullspace
-
-    nns = translation_near_nullspace(pb, A.getNestSubMatrix(0, 0))
-    solver = BlockSolver(A, P, SolverParams(rtol=1e-12), near_nullspace=nns)
-    solver.solve(b, x)
-    dx.vec_to_function(xu, pb.u)
-    dx.vec_to_function(xp, pb.p)
-    solver.destroy()
-    return errors(pb, ue, pe)
-
-
 def test_manufactured_solution_rates():
     """Observed rates over three refinements: 3 (u, L2), 2 (u, H1), 2 (p, L2)."""
     ns = [4, 8, 16]
-    errs = [_mms_errors(n) for n in ns]
+    errs = [manufactured_errors(n) for n in ns]
     for key, expected in (("u_L2", 3.0), ("u_H1", 2.0), ("p_L2", 2.0)):
         rates = [
             math.log(errs[i][key] / errs[i + 1][key]) / math.log(ns[i + 1] / ns[i])

@@ -862,16 +862,15 @@ network run. `cp out/cell/permeability_curve.json porenet/data/` ships the curve
 def measure_solver_evidence(out: Path | None = None) -> dict:
     """Empty channel, manufactured-solution rates and the cubic array vs Hasimoto."""
     from stokes_cell import _dolfinx as dx
-    from stokes_cell.geometry import ArrayParams, CellParams, MeshParams, create_box_mesh
-    from stokes_cell.permeability import cell_result, hasimoto_K, make_cell_solver, solve_array
-    from stokes_cell.problem import (
-        assemble_operator,
-        assemble_rhs,
-        errors,
-        manufactured_problem,
-        translation_near_nullspace,
+    from stokes_cell.geometry import ArrayParams, CellParams, MeshParams
+    from stokes_cell.permeability import (
+        cell_result,
+        hasimoto_K,
+        make_cell_solver,
+        manufactured_errors,
+        solve_array,
     )
-    from stokes_cell.solvers import BlockSolver, SolverParams
+    from stokes_cell.solvers import SolverParams
     from stokes_cell.sweep import atomic_write_json, provenance
 
     ufl = dx.ufl
@@ -895,20 +894,7 @@ def measure_solver_evidence(out: Path | None = None) -> dict:
     ns = [4, 8, 16]
     errs = []
     for n in ns:
-        bm = create_box_mesh(n)
-        pb, ue_, pe_ = manufactured_problem(bm, mu=1.0, degree=2)
-        A, P = assemble_operator(pb)
-        b = assemble_rhs(pb)
-        xu = A.getNestSubMatrix(0, 0).createVecRight()
-        xp = A.getNestSubMatrix(0, 1).createVecRight()
-        xx = dx.PETSc.Vec().createNest([xu, xp])
-        nns = translation_near_nullspace(pb, A.getNestSubMatrix(0, 0))
-        s = BlockSolver(A, P, SolverParams(rtol=1e-12), near_nullspace=nns)
-        s.solve(b, xx)
-        dx.vec_to_function(xu, pb.u)
-        dx.vec_to_function(xp, pb.p)
-        s.destroy()
-        errs.append(errors(pb, ue_, pe_))
+        errs.append(manufactured_errors(n))
     rates = {
         k: [math.log(errs[i][k] / errs[i + 1][k]) / math.log(ns[i + 1] / ns[i]) for i in range(2)]
         for k in ("u_L2", "u_H1", "p_L2")
