@@ -114,6 +114,9 @@ class FlowParams:
     pressure_drop: float = 1.0
     backend: str = "petsc"
     rtol: float = 1e-12
+    #: where the reservoir pressures act: at the inlet/outlet ``lines`` (default) or at the
+    #: ``outermost_grains`` (the boundary-treatment comparison of DESIGN §3.8)
+    reservoir: str = "lines"
 
     def __post_init__(self) -> None:
         require_range("flow.pressure_drop", self.pressure_drop, 0.0, None, low_open=True, unit="Pa")
@@ -122,6 +125,10 @@ class FlowParams:
             f"flow.backend = {self.backend!r} is not allowed: choose 'petsc' or 'scipy'",
         )
         require_range("flow.rtol", self.rtol, 0.0, 1e-3, low_open=True)
+        require(
+            self.reservoir in ("lines", "outermost_grains"),
+            f"flow.reservoir = {self.reservoir!r} is not allowed: choose 'lines' or 'outermost_grains'",
+        )
 
 
 @dataclass(frozen=True)

@@ -116,7 +116,11 @@ class Simulation:
         cfg = self.config
         t0 = time.perf_counter()
         throats = build_throats(
-            self.triangulation, self.state.positions, self.y_bounds[1], self.y_bounds[0]
+            self.triangulation,
+            self.state.positions,
+            self.y_bounds[1],
+            self.y_bounds[0],
+            reservoir=cfg.flow.reservoir,
         )
         g = throat_conductance(
             throats.width, throats.length, self.diameter, cfg.fluid.viscosity, self.curve

@@ -11,6 +11,12 @@ triangulation records in ``hull_top``). Such a throat runs from the pore barycen
 ``MIN_HULL_LENGTH_FRACTION``·w so that a pore touching the line never gets an infinite
 conductance, and its direction is (0, +1) towards the inlet or (0, −1) towards the outlet.
 
+With ``reservoir="outermost_grains"`` (the comparison DESIGN §3.8 asks for) the reservoirs
+are tied to the outermost grains instead: a boundary throat then runs from the pore
+barycentre to the midpoint of its hull edge (the gap between the two outermost grains), with
+the same floor, so the pressure is imposed right at the outer grain chain rather than at the
+line.
+
 All lengths in metres. See docs/network.md.
 """
 
@@ -58,8 +64,16 @@ class Throats:
         return self.pores[:, 1] < 0
 
 
+#: where the reservoirs' pressures act on the boundary throats
+RESERVOIRS = ("lines", "outermost_grains")
+
+
 def build_throats(
-    tri: PeriodicTriangulation, positions: np.ndarray, y_in: float, y_out: float
+    tri: PeriodicTriangulation,
+    positions: np.ndarray,
+    y_in: float,
+    y_out: float,
+    reservoir: str = "lines",
 ) -> Throats:
     """Throat geometry of ``tri`` for grain centres ``positions`` (N,2, m).
 
@@ -96,13 +110,23 @@ def build_throats(
     dx = bx[t1] - bx[t0]
     dx -= lx * np.rint(dx * (1.0 / lx))
     dy = by[t1] - by[t0]
-    line = np.where(top, y_in, y_out)
-    dy[hull] = line - by[t0[hull]]
+    if reservoir == "lines":
+        line = np.where(top, y_in, y_out)
+        dy[hull] = line - by[t0[hull]]
+    elif reservoir == "outermost_grains":
+        hi, hj = i[hull], j[hull]
+        mx = 0.5 * (x[hi] + x[hj] + tri.edge_shift[hull] * lx)
+        dxh = mx - bx[t0[hull]]
+        dx[hull] = dxh - lx * np.rint(dxh * (1.0 / lx))
+        dy[hull] = 0.5 * (y[hi] + y[hj]) - by[t0[hull]]
+    else:
+        raise InputError(f"reservoir = {reservoir!r} is not allowed: choose one of {RESERVOIRS}")
     length = np.sqrt(dx * dx + dy * dy)  # > 0: the pores of an edge lie on opposite sides
     direction = np.empty((dx.shape[0], 2))
     direction[:, 0] = dx / length
     direction[:, 1] = dy / length
-    direction[hull, 1] = np.where(top, 1.0, -1.0)
+    if reservoir == "lines":
+        direction[hull, 1] = np.where(top, 1.0, -1.0)
     length[hull] = np.maximum(length[hull], MIN_HULL_LENGTH_FRACTION * width[hull])
     pores = et.copy()
     pores[hull, 1] = np.where(top, INLET, OUTLET)
@@ -117,4 +141,4 @@ def build_throats(
     )
 
 
-__all__ = ["INLET", "MIN_HULL_LENGTH_FRACTION", "OUTLET", "Throats", "build_throats"]
+__all__ = ["INLET", "MIN_HULL_LENGTH_FRACTION", "OUTLET", "RESERVOIRS", "Throats", "build_throats"]

@@ -113,3 +113,38 @@ def test_perfect_lattice_throats():
         sorted(lengths), sorted({round(np.sqrt(2) / 3, 9), round(np.sqrt(5) / 3, 9)})
     )
     assert np.allclose(th.length[th.boundary] / l0, 5.0 / 6.0)
+
+
+def test_reservoirs_at_outermost_grains_shorten_only_boundary_throats():
+    """The DESIGN §3.8 comparison variant: boundary throats end at their hull edge."""
+    from porenet.lattice import regularized_random_network
+    from porenet.params import NetworkParams
+    from porenet.throats import build_throats
+    from porenet.triangulation import triangulate
+
+    d = 30e-6
+    pos, (lx, ly) = regularized_random_network(NetworkParams(nx=8, ny=8, seed=4), d)
+    tri = triangulate(pos, lx, y_in=ly, y_out=0.0)
+    lines = build_throats(tri, pos, ly, 0.0)
+    grains = build_throats(tri, pos, ly, 0.0, reservoir="outermost_grains")
+    hull = np.zeros(len(tri.edges), dtype=bool)
+    hull[tri.hull] = True
+    np.testing.assert_array_equal(lines.length[~hull], grains.length[~hull])
+    np.testing.assert_array_equal(lines.pores, grains.pores)
+    # a boundary throat runs from its pore's barycentre to the midpoint of its hull edge
+    for e in np.flatnonzero(hull):
+        a, b = tri.edges[e]
+        mid = 0.5 * (pos[a] + pos[b] + [tri.edge_shift[e] * lx, 0.0])
+        c = grains.barycentres[tri.edge_triangles[e, 0]]
+        dxe = (mid[0] - c[0] + lx / 2) % lx - lx / 2
+        want = max(np.hypot(dxe, mid[1] - c[1]), MIN_HULL_LENGTH_FRACTION * grains.width[e])
+        assert grains.length[e] == pytest.approx(want, rel=1e-12)
+    np.testing.assert_allclose(np.hypot(*grains.direction.T), 1.0, rtol=1e-12)
+
+
+def test_unknown_reservoir_is_a_clear_error():
+    from porenet.errors import InputError
+    from porenet.params import FlowParams
+
+    with pytest.raises(InputError, match="flow.reservoir = 'wall'"):
+        FlowParams(reservoir="wall")

@@ -311,6 +311,9 @@ def build_report(
     dp = config.flow.pressure_drop
     sens_rows.append(sens_case("pressure_x10", {"flow.pressure_drop": 10 * dp}))
     sens_rows.append(sens_case("pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
+    sens_rows.append(
+        sens_case("reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
+    )
     alt_curve = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
     if alt_curve.is_file():
         sens_rows.append(sens_case("cell_length_2w", {"curve": str(alt_curve)}))
@@ -521,6 +524,16 @@ def _markdown(
         "realizations each (same seeds as the main runs):",
         "",
         _md_table(["case", "histogram peaks (folded)", "κ_macro/κ0", "touching pairs"], sens_rows),
+        "",
+        "Cases: `dt_halved` halves the adaptive step bound (largest displacement per step) and "
+        "doubles the step cap and the steady-state window, so the same physical time is covered; "
+        "`pressure_x10`/`pressure_x0.1` scale Δp (the grain Stokes number v/(nC·d) with it, since "
+        "the grains are overdamped); `reservoirs_at_outermost_grains` ties the reservoir "
+        "pressures to the outermost grains instead of the inlet/outlet lines (DESIGN §3.8); "
+        "`cell_length_2w` uses the permeability curve computed with l_cell = 2w "
+        "(`porenet/data/permeability_curve_l2w.json`). κ_macro/κ0 of each case is relative to "
+        "its own curve's κ0. Differences between cases are to be read against the spread "
+        "between realizations (the ± s.e. of the main table).",
         "",
         "Touching tolerance δ (same final states, pairs with distance ≤ d(1 + δ)):",
         "",
