@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -336,7 +336,6 @@ __all__ = [
     "config_to_toml",
     "load_config",
     "porosity_for_spacing",
-    "replace",
     "slab_porosity",
     "spacing_for_porosity",
 ]
