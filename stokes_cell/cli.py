@@ -43,7 +43,13 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("solve", help="permeability of the channel cell")
     s.add_argument("--w-over-d", type=float, required=True, help="cell width / d (> 1)")
-    s.add_argument("--gap", type=float, default=DEFAULT_GAP, help="relative gap eps (0, 0.2]")
+    s.add_argument(
+        "--gap",
+        type=float,
+        default=DEFAULT_GAP,
+        help="relative gap eps in (0, 0.2]; κ is reported at this eps (the eps -> 0 limit "
+        "is what `sweep` extrapolates; see docs/verification.md §3)",
+    )
     s.add_argument("--length-over-width", type=float, default=1.0, help="l_cell / w")
     s.add_argument("--d", type=float, default=30e-6, help="grain diameter, m")
     s.add_argument("--symmetry", action="store_true", help="solve the half cell x < w/2")

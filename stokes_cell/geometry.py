@@ -30,8 +30,9 @@ from dataclasses import dataclass, field
 
 from porenet.errors import InputError, require_range
 
-#: Default relative gap: sphere diameter is d (1 - DEFAULT_GAP). Provisional; the gap study
-#: of a later issue (kappa(eps) as eps -> 0) fixes the final value.
+#: Default relative gap of a single solve: sphere diameter is d (1 - DEFAULT_GAP). The gap
+#: study (docs/verification.md §3) shows kappa(eps) is first order in eps, so no single eps is
+#: shipped: the sweep extrapolates every point to eps -> 0.
 DEFAULT_GAP = 0.02
 #: Default refinement parameter (far-field element size in units of d).
 DEFAULT_H = 0.18
