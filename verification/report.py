@@ -153,12 +153,24 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
             "runs": len(summaries),
             "wall_time_s": float(sum(s["wall_time_s"] for s in summaries)),
             "touching_pairs_mean": float(np.mean([s["touching_pairs"] for s in summaries])),
+            "kappa_drift_last_quarter": float(
+                np.mean([_kappa_drift(run_folder(out, phi, s)) for s in seeds])
+            ),
             **_line_crowding(
                 config.with_overrides({"network.porosity": phi}),
                 [run_folder(out, phi, s) for s in seeds],
             ),
         }
     return stats
+
+
+def _kappa_drift(folder: Path) -> float:
+    """Relative change of κ_macro/κ0 over the last quarter of a run's steps (timeseries.csv)."""
+    data = np.genfromtxt(folder / "timeseries.csv", delimiter=",", names=True)
+    k = np.atleast_1d(data["kappa_over_kappa0"])
+    if k.size < 4:
+        return float("nan")
+    return float(k[-1] / k[(3 * k.size) // 4] - 1.0)
 
 
 def _line_crowding(config: SimulationConfig, folders: list[Path]) -> dict:
@@ -478,6 +490,7 @@ def _markdown(
                 "κ_macro/κ0",
                 "± s.e.",
                 "runs steady",
+                "κ change over the last quarter of the steps",
                 "grains ≤ 2d from inlet / outlet line (at start)",
             ],
             [
@@ -486,6 +499,7 @@ def _markdown(
                     v["kappa_ratio_mean"],
                     v["kappa_ratio_se"],
                     f"{v['steady']}/{v['runs']}",
+                    f"{100 * v['kappa_drift_last_quarter']:+.1f} %",
                     f"{v['near_inlet_fraction']:.2f} / {v['near_outlet_fraction']:.2f} "
                     f"({v['near_line_fraction_initial']:.2f})",
                 ]
@@ -663,8 +677,10 @@ def _discussion(preset, peaks, fit, kstats) -> str:
     parts.append(
         "Steady state: with frictionless contacts and frictionless lines, grains can keep sliding along "
         "a line or along one another in x (x is periodic), so the displacement criterion may not be met "
-        "before the step cap even when the pattern no longer changes statistically. Where runs hit the "
-        "cap, the κ time series in `timeseries.csv` of each run folder shows whether κ_macro had settled."
+        "before the step cap even when the pattern no longer changes statistically. The column "
+        "'κ change over the last quarter of the steps' above shows how far κ_macro still moved "
+        "before the cap: where it exceeds the ± s.e., the numbers describe a transient, not a "
+        "steady state, and a larger step cap is needed."
     )
     parts.append(
         f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
