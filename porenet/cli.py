@@ -128,7 +128,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from porenet.sweep import mpi_comm, parse_porosities, run_sweep, tasks_for
+    from porenet.sweep import FINISHED, mpi_comm, parse_porosities, run_sweep, tasks_for
 
     config = _config_from_args(args)
     tasks = tasks_for(
@@ -144,7 +144,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     summary = {
         "runs": len(results),
         "out": str(args.out),
-        "finished": sum(r.get("status") in ("steady", "step cap") for r in results),
+        "finished": sum(r.get("status") in FINISHED for r in results),
     }
     _emit(
         args,
@@ -157,7 +157,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _summary_lines(summary: dict, out: str | Path) -> list[str]:
     return [
         f"run folder: {out}",
-        f"status: {summary['status']} after {summary['steps']} steps (t = {summary['time']:.4g} s)",
+        f"status: {summary['status']} after {summary['steps']} steps (t = {summary['time']:.4g} s)"
+        + (f" — {summary['stop_reason']}" if summary.get("stop_reason") else ""),
         f"porosity {summary['porosity']}, {summary['grains']} grains, seed {summary['seed']}",
         f"κ_macro = {summary['kappa_macro']:.6g} m²  (κ_macro/κ0 = {summary['kappa_over_kappa0']:.6g})",
         f"touching pairs: {summary['touching_pairs']}",

@@ -17,6 +17,15 @@ class SolverError(RuntimeError):
     """A linear or nonlinear solver did not converge."""
 
 
+class LayerTornError(RuntimeError):
+    """During a run the grain layer stopped being one strip of pores between the two lines.
+
+    This happens when the grains open a void wide enough to reach a line (an erosion channel):
+    the pore network, as the model defines it (docs/network.md), no longer exists. The run
+    stops there with status ``layer torn``; it is a result of the dynamics, not a user error.
+    """
+
+
 def require(condition: bool, message: str) -> None:
     """Raise :class:`InputError` with ``message`` unless ``condition`` holds."""
     if not condition:

@@ -23,7 +23,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from porenet.errors import InputError
+from porenet.errors import InputError, LayerTornError
 from porenet.io import (
     provenance,
     read_npz,
@@ -146,6 +146,9 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
             status = sim.run(on_step=progress, should_checkpoint=lambda s: write_checkpoint(s, out))
     except KeyboardInterrupt:
         status = "interrupted"
+    except LayerTornError as exc:
+        status = "layer torn"
+        sim.stop_reason = str(exc)
     finally:
         if progress is not None:
             progress.close()
@@ -164,7 +167,10 @@ def finish(
     from porenet.analysis import touching_pairs
 
     st = sim.state
-    flow = sim.solve_flow()  # the flow of the final configuration
+    if status == "layer torn":
+        flow = sim.flow  # the last configuration that still had a pore network
+    else:
+        flow = sim.solve_flow()  # the flow of the final configuration
     write_npz_atomic(
         out / FINAL,
         positions=st.positions,
@@ -184,6 +190,7 @@ def finish(
     pairs = touching_pairs(st.positions, sim.diameter, sim.lx, delta=0.01)
     summary = {
         "status": status,
+        "stop_reason": getattr(sim, "stop_reason", None),
         "steps": st.step,
         "time": st.time,
         "porosity": cfg.network.porosity,

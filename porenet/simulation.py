@@ -37,7 +37,7 @@ from porenet.dynamics import (
     integrate_drag,
     mean_fluid_velocity,
 )
-from porenet.errors import InputError
+from porenet.errors import InputError, LayerTornError
 from porenet.flow import FlowSolution, PressureSolver, throat_conductance
 from porenet.lattice import regularized_random_network
 from porenet.params import SimulationConfig
@@ -103,6 +103,8 @@ class Simulation:
         self.throats: Throats | None = None
         self.flow: FlowSolution | None = None
         self.neighbours = NeighbourList(self.diameter, self.lx)
+        #: why the run stopped early, if it did (set by the runner)
+        self.stop_reason: str | None = None
         #: steps on which the flip repair fell back to a full triangulation
         self.fallbacks = 0
         self.timings = {"triangulation": 0.0, "assembly": 0.0, "solve": 0.0, "dynamics": 0.0}
@@ -151,6 +153,18 @@ class Simulation:
         if st.step % cfg.run.checkpoint_every == 0:
             self._solver = self._new_solver()  # resume identity, see module docstring
         t0 = time.perf_counter()
+        try:
+            flips = self._retriangulate()
+        except InputError as exc:  # raised by the triangulation's strip checks
+            raise LayerTornError(f"step {st.step}: {exc}") from None
+        self.timings["triangulation"] += time.perf_counter() - t0
+
+        flow = self.solve_flow()
+        return self._move_grains(flow, flips)
+
+    def _retriangulate(self) -> int:
+        """Restore the triangulation for the current positions; return the number of flips."""
+        cfg, st = self.config, self.state
         if cfg.dynamics.triangulation == "full":
             self.triangulation = triangulate(st.positions, self.lx, y_in=self.ly, y_out=0.0)
             flips = 0
@@ -161,10 +175,11 @@ class Simulation:
             if flips == REPAIR_FALLBACK:
                 self.fallbacks += 1
                 flips = 0
-        self.timings["triangulation"] += time.perf_counter() - t0
+        return flips
 
-        flow = self.solve_flow()
-
+    def _move_grains(self, flow: FlowSolution, flips: int) -> StepDiagnostics:
+        """Drag, contacts, frame re-centring and bookkeeping of one step."""
+        cfg, st = self.config, self.state
         t3 = time.perf_counter()
         n_grains = len(st.positions)
         v_bar, n = mean_fluid_velocity(flow.throat_velocity, self.throats.grains, n_grains)

@@ -17,7 +17,8 @@ from pathlib import Path
 from porenet.errors import InputError
 from porenet.params import SimulationConfig
 
-FINISHED = ("steady", "step cap")
+#: terminal statuses: a rerun skips these runs ("layer torn": see porenet.errors.LayerTornError)
+FINISHED = ("steady", "step cap", "layer torn")
 
 
 @dataclass(frozen=True)

@@ -196,3 +196,37 @@ def test_interrupt_and_off_checkpoint_cap_still_resume_identically(tmp_path):
     b = np.load(tmp_path / "part" / "state_final.npz")
     np.testing.assert_array_equal(a["positions"], b["positions"])
     np.testing.assert_array_equal(a["velocities"], b["velocities"])
+
+
+def test_a_layer_torn_by_a_channel_stops_the_run_cleanly(tmp_path, monkeypatch):
+    """When the grains open a void to a line, the run ends with status 'layer torn'.
+
+    The stored configuration (tests/data/torn_layer_16x16.npz) is the state a 16×16 run at
+    φ = 0.71 reached after ~10⁴ steps: a void reaches the outlet line and the real triangles no
+    longer form one strip. The triangulation rejects it; during a run that is a stop, not a crash.
+    """
+    from pathlib import Path
+
+    from porenet import simulation as simulation_module
+    from porenet.errors import InputError
+    from porenet.triangulation import triangulate
+
+    torn = np.load(Path(__file__).with_name("data") / "torn_layer_16x16.npz")
+    lx, ly = torn["box"]
+    with pytest.raises(InputError, match="boundary chain"):
+        triangulate(torn["positions"], lx, y_in=ly, y_out=0.0)
+
+    calls = {"n": 0}
+    real_repair = simulation_module.repair
+
+    def failing_repair(tri, positions, **kw):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise InputError("the grain layer is too sparse (a boundary chain is not closed)")
+        return real_repair(tri, positions, **kw)
+
+    monkeypatch.setattr(simulation_module, "repair", failing_repair)
+    summary = start_run(small_config(), tmp_path / "r", progress=None)
+    assert summary["status"] == "layer torn" and summary["steps"] == 3
+    assert "step 3" in summary["stop_reason"]
+    assert (tmp_path / "r" / "state_final.npz").is_file()
