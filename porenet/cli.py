@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from porenet.errors import InputError, SolverError
+from porenet.errors import InputError, SolverError, report_error
 
 
 def _config_from_args(args: argparse.Namespace):
@@ -220,12 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except SolverError as exc:
-        print(f"solver error: {exc}", file=sys.stderr)
-        return 3
+    except (InputError, SolverError) as exc:
+        return report_error(exc)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,26 @@ class LayerTornError(RuntimeError):
     """
 
 
+#: exit statuses of the command-line interfaces
+EXIT_USER_ERROR = 2
+EXIT_SOLVER_ERROR = 3
+
+
+def report_error(exc: InputError | SolverError) -> int:
+    """Print the one-line message of a user or solver error (no traceback); return the exit status.
+
+    Both CLIs (``porenet``, ``stokes-cell``) use this: 2 for a bad input, 3 for a solver that
+    did not converge.
+    """
+    import sys
+
+    if isinstance(exc, InputError):
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    print(f"solver error: {exc}", file=sys.stderr)
+    return EXIT_SOLVER_ERROR
+
+
 def require(condition: bool, message: str) -> None:
     """Raise :class:`InputError` with ``message`` unless ``condition`` holds."""
     if not condition:

@@ -3,7 +3,7 @@
 (:mod:`stokes_cell.navier_stokes`).
 
 User errors print ``error: <message>`` on stderr and exit with status 2 (no traceback, no
-output file). Solver failures exit with status 1.
+output file). Solver failures exit with status 3.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from porenet.errors import InputError, SolverError
+from porenet.errors import InputError, SolverError, report_error
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -312,12 +312,8 @@ def main(argv: list[str] | None = None) -> int:
             out = _run_ns(args)
         else:
             out = _run(args)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except SolverError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except (InputError, SolverError) as exc:
+        return report_error(exc)
     from stokes_cell._dolfinx import MPI
 
     if MPI.COMM_WORLD.rank == 0:

@@ -11,6 +11,19 @@ from porenet.errors import InputError
 from porenet.sweep import parse_porosities, run_folder
 from verification.report import build_report
 
+#: a sweep small enough for the test suite (two porosities × two seeds, 6×6 grains, 5 steps)
+TINY_SWEEP = [
+    "sweep",
+    "--porosity",
+    "0.6,0.75",
+    "--realizations",
+    "2",
+    "--grains",
+    "6",
+    "--max-steps",
+    "5",
+]
+
 
 def test_parse_porosities():
     assert parse_porosities("0.57,0.71") == [0.57, 0.71]
@@ -21,20 +34,7 @@ def test_parse_porosities():
 
 
 def test_sweep_skips_finished_runs(tmp_path, capsys):
-    argv = [
-        "sweep",
-        "--porosity",
-        "0.6,0.75",
-        "--realizations",
-        "2",
-        "--grains",
-        "6",
-        "--max-steps",
-        "5",
-        "--out",
-        str(tmp_path),
-        "--json",
-    ]
+    argv = [*TINY_SWEEP, "--out", str(tmp_path), "--json"]
     assert porenet_main(argv) == 0
     first = json.loads(capsys.readouterr().out)
     assert first == {"runs": 4, "out": str(tmp_path), "finished": 4}
@@ -92,15 +92,7 @@ def test_sweep_under_mpirun_spreads_runs_over_ranks(tmp_path):
         sys.executable,
         "-m",
         "porenet.cli",
-        "sweep",
-        "--porosity",
-        "0.6,0.75",
-        "--realizations",
-        "2",
-        "--grains",
-        "6",
-        "--max-steps",
-        "5",
+        *TINY_SWEEP,
         "--out",
         str(tmp_path),
         "--json",
