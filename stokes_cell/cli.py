@@ -123,19 +123,19 @@ def _parser() -> argparse.ArgumentParser:
     study(ls, sw.DEFAULT_SWEEP_GAPS)
     eps_source(ls)
 
+    def single_cell(p, mesh_size: float) -> None:
+        p.add_argument("--w-over-d", type=float, default=1.5)
+        p.add_argument("--gap", type=float, default=DEFAULT_GAP)
+        p.add_argument("--mesh-size", type=float, default=mesh_size)
+        p.add_argument("--out", default=None, help="write the result JSON here")
+
     dc = sub.add_parser("darcy", help="U against dp at fixed w/d (the paper's Darcy check)")
-    dc.add_argument("--w-over-d", type=float, default=1.5)
-    dc.add_argument("--gap", type=float, default=DEFAULT_GAP)
-    dc.add_argument("--mesh-size", type=float, default=0.25)
+    single_cell(dc, 0.25)
     dc.add_argument("--dp", type=float, nargs="+", default=list(sw.DARCY_DPS))
-    dc.add_argument("--out", default=None, help="write the result JSON here")
 
     rn = sub.add_parser("reynolds", help="Navier-Stokes kappa_apparent(Re) (Newton)")
-    rn.add_argument("--w-over-d", type=float, default=1.5)
-    rn.add_argument("--gap", type=float, default=DEFAULT_GAP)
-    rn.add_argument("--mesh-size", type=float, default=0.3)
+    single_cell(rn, 0.3)
     rn.add_argument("--re", type=float, nargs="+", default=list(sw.DEFAULT_RE))
-    rn.add_argument("--out", default=None, help="write the result JSON here")
 
     sl = sub.add_parser("slices", help="|u|/U in x-z planes (the paper's Fig. 4)")
     sl.add_argument("--w-over-d", type=float, default=1.05)

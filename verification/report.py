@@ -361,40 +361,50 @@ def build_report(
     write_text_atomic(
         docs / "index.md",
         _markdown(
-            preset,
-            config,
-            curve,
-            kstats,
-            peaks,
-            fit,
-            conf_pngs,
-            sens_rows,
-            delta_table,
-            wall,
-            run_wall,
-            numbers["provenance"],
-            interior_peaks,
+            ReportData(
+                preset=preset,
+                config=config,
+                curve=curve,
+                kstats=kstats,
+                peaks=peaks,
+                interior_peaks=interior_peaks,
+                fit=fit,
+                conf_pngs=conf_pngs,
+                sens_rows=sens_rows,
+                delta_table=delta_table,
+                wall=wall,
+                run_wall=run_wall,
+                prov=numbers["provenance"],
+            )
         ),
     )
     log(f"report[{preset.name}]: wrote {docs / 'index.md'} in {wall:.0f} s")
     return docs / "index.md"
 
 
-def _markdown(
-    preset,
-    config,
-    curve,
-    kstats,
-    peaks,
-    fit,
-    conf_pngs,
-    sens_rows,
-    delta_table,
-    wall,
-    run_wall,
-    prov,
-    interior_peaks,
-) -> str:
+@dataclass(frozen=True)
+class ReportData:
+    """Everything the Markdown page shows, computed by :func:`build_report`."""
+
+    preset: Preset
+    config: SimulationConfig
+    curve: PermeabilityCurve
+    kstats: dict
+    peaks: dict
+    interior_peaks: dict
+    fit: object
+    conf_pngs: dict
+    sens_rows: list
+    delta_table: object
+    wall: float
+    run_wall: float
+    prov: dict
+
+
+def _markdown(r: ReportData) -> str:
+    preset, config, curve, kstats, peaks = r.preset, r.config, r.curve, r.kstats, r.peaks
+    interior_peaks, fit, conf_pngs, sens_rows = r.interior_peaks, r.fit, r.conf_pngs, r.sens_rows
+    delta_table, wall, run_wall, prov = r.delta_table, r.wall, r.run_wall, r.prov
     d = config.grains.diameter
     lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
     lines += [
