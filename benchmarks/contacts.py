@@ -91,6 +91,7 @@ def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list,
                 y_bounds=yb,
                 frame_velocity=tr[f"{k}_frame_velocity"],
                 **extra,
+                **({"guess": res.loaded} if getattr(res, "loaded", None) is not None else {}),
             )
             t2 = time.perf_counter()
             t_rc += t1 - t0

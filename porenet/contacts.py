@@ -81,7 +81,9 @@ class ContactResult:
     touching the outlet (bottom) / inlet (top) wall after the step. ``n_iterations``: projection
     sweeps; ``n_rebuilds``: candidate-list rebuilds; ``n_scaled_back``: grains whose
     displacement the fallback reduced; ``max_overlap``: largest remaining overlap / d (≥ 0);
-    ``converged``: the projection met its tolerance without the fallback.
+    ``converged``: the projection met its tolerance without the fallback; ``loaded`` (K,) bool:
+    the pairs that carried a correction (a positive multiplier) in the last projection round,
+    the natural first guess of the contacts that :func:`remove_approach_velocity` must stop.
     """
 
     dx: np.ndarray
@@ -95,6 +97,7 @@ class ContactResult:
     n_scaled_back: int
     max_overlap: float
     converged: bool
+    loaded: np.ndarray | None = None
 
 
 def _wrapped(positions: np.ndarray, lx: float) -> np.ndarray:
@@ -358,6 +361,7 @@ def resolve_contacts(
     try_qp = jacobi_sweeps >= 0
     qp_failures = 0
     converged = False
+    loaded_keys = np.zeros(0, dtype=np.int64)
     while True:
         q = pos + step
         sep = _separation(q, i, j, shift)
@@ -402,9 +406,11 @@ def resolve_contacts(
                 first = newton_steps == 1
                 keys = (grains, wi.astype(np.int64) * n + wj, n)
                 warm = neighbours if (first and neighbours.warm_start) else None
-                if _project_linearised(
+                round_keys = _project_linearised(
                     p0, st, li, lj, wshift, wsep0, mob, d, target, dist_ok, ylo, yhi, keys, warm
-                ):
+                )
+                if round_keys is not None:
+                    loaded_keys = round_keys
                     _clamp_walls(p0[:, 1], st, ylo, yhi, mob)
                     break
                 qp_failures += 1
@@ -469,6 +475,7 @@ def resolve_contacts(
     max_overlap = float(max(0.0, (d - dist.min()) / d)) if dist.size else 0.0
     touch = dist <= d * (1.0 + contact_gap)
     pairs = np.column_stack((i[touch], j[touch])).astype(np.intp)
+    loaded = np.isin(i[touch].astype(np.int64) * n + j[touch], loaded_keys)
     normals = sep[touch] / dist[touch][:, None]
     y = q[:, 1]
     gap = contact_gap * d
@@ -486,6 +493,7 @@ def resolve_contacts(
         n_scaled_back=scaled_back,
         max_overlap=max_overlap,
         converged=converged,
+        loaded=loaded,
     )
 
 
@@ -520,6 +528,50 @@ class _Rows:
         )
         self.wcols = 2 * wg + 1
         self.wvals = np.asarray(wsign, dtype=np.float64)
+        self._gram: sp.csc_matrix | None = None
+
+    def gram(self) -> sp.csc_matrix:
+        """M = AAᵀ (nc × nc, symmetric, CSC with sorted indices), built once per system.
+
+        Every diagonal entry is stored and ≥ 1 (a row has a unit normal on a mobile grain)."""
+        if self._gram is None:
+            kp, nc = self.kp, self.nc
+            indptr = np.concatenate(
+                (np.arange(0, 4 * kp + 1, 4), 4 * kp + np.arange(1, nc - kp + 1))
+            )
+            a_mat = sp.csr_matrix(
+                (
+                    np.concatenate((self.pvals.ravel(), self.wvals)),
+                    np.concatenate((self.pcols.ravel(), self.wcols)),
+                    indptr,
+                ),
+                shape=(nc, 2 * self.ng),
+            )
+            m = (a_mat @ a_mat.T).tocsc()
+            m.sort_indices()
+            self._gram = m
+        return self._gram
+
+    def gram_block(self, rows: np.ndarray, shift: float) -> sp.csc_matrix:
+        """M[rows][:, rows] + ``shift``·I for sorted row indices, gathered from :meth:`gram`
+        with index arithmetic (no sparse products: this is built once per active set)."""
+        m = self.gram()
+        nr = rows.size
+        local = np.full(self.nc, -1, dtype=np.int64)
+        local[rows] = np.arange(nr)
+        start = m.indptr[rows]
+        length = m.indptr[rows + 1] - start
+        ends = np.cumsum(length)
+        at = np.repeat(start - ends + length, length) + np.arange(ends[-1] if nr else 0)
+        new = local[m.indices[at]]
+        keep = new >= 0
+        col = np.repeat(np.arange(nr), length)[keep]
+        indices = new[keep]
+        data = m.data[at][keep]
+        data[indices == col] += shift
+        indptr = np.zeros(nr + 1, dtype=np.int64)
+        np.cumsum(np.bincount(col, minlength=nr), out=indptr[1:])
+        return sp.csc_matrix((data, indices, indptr), shape=(nr, nr))
 
     def at(self, lam: np.ndarray) -> np.ndarray:
         """Aᵀλ, shape (2·ng,)."""
@@ -567,44 +619,26 @@ class _Rows:
 
         elif npr + nw < m:
             # fewer rows than coordinates: the same solve through the dual (Woodbury),
-            # (I + ρAᵀA)⁻¹ = I − Aᵀ(AAᵀ + I/ρ)⁻¹A, a smaller sparse SPD factorisation; the
-            # regularisation enters as one extra column of value 1/√ρ per row
-            ns = npr + nw
-            inv_r = 1.0 / np.sqrt(rho)
-            extra = m + np.arange(ns)
-            indices = np.concatenate(
-                (
-                    np.column_stack((lc_p.reshape(npr, 4), extra[:npr])).ravel(),
-                    np.column_stack((lc_w, extra[npr:])).ravel(),
-                )
-            )
-            data = np.concatenate(
-                (
-                    np.column_stack((self.pvals[rp], np.full(npr, inv_r))).ravel(),
-                    np.column_stack((self.wvals[rw], np.full(nw, inv_r))).ravel(),
-                )
-            )
-            indptr = np.concatenate((np.arange(0, 5 * npr, 5), 5 * npr + 2 * np.arange(nw + 1)))
-            a_reg = sp.csr_matrix((data, indices, indptr), shape=(ns, m + ns))
-            k = a_reg @ a_reg.T  # symmetric: its CSR arrays are those of a CSC matrix
+            # (I + ρAᵀA)⁻¹ = I − Aᵀ(AAᵀ + I/ρ)⁻¹A, a smaller sparse SPD factorisation whose
+            # matrix is a principal block of the system's Gram matrix
             lu = spla.splu(
-                sp.csc_matrix((k.data, k.indices, k.indptr), shape=k.shape),
+                self.gram_block(np.concatenate((rp, kp + rw)), 1.0 / rho),
                 permc_spec="MMD_AT_PLUS_A",
                 diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True},
             )
-            a_mat = sp.csr_matrix(
-                (
-                    np.concatenate((self.pvals[rp].ravel(), self.wvals[rw])),
-                    np.concatenate((lc_p, lc_w)),
-                    np.concatenate((np.arange(0, 4 * npr + 1, 4), 4 * npr + np.arange(1, nw + 1))),
-                ),
-                shape=(ns, m),
-            )
-            a_t = a_mat.T
+            pc, pv = self.pcols[rp], self.pvals[rp]
+            wc, wv = self.wcols[rw], self.wvals[rw]
+            n2 = 2 * self.ng
 
-            def solve_local(b: np.ndarray) -> np.ndarray:
-                return b - a_t @ lu.solve(a_mat @ b)
+            def solve_dual(b: np.ndarray) -> np.ndarray:
+                y = lu.solve(np.concatenate(((pv * b[pc]).sum(axis=1), wv * b[wc])))
+                x = b - np.bincount(pc.ravel(), (pv * y[:npr, None]).ravel(), minlength=n2)
+                if nw:
+                    x -= np.bincount(wc, wv * y[npr:], minlength=n2)
+                return x
+
+            return solve_dual
 
         else:
             r = np.sqrt(rho)
@@ -641,6 +675,7 @@ def _solve_qp(
     *,
     tol: float,
     lam0: np.ndarray | None = None,
+    active0: np.ndarray | None = None,
     comp_tol: float = 1e-8,
     rho: float = 1e6,
     rho_growth: float = 10.0,
@@ -675,7 +710,10 @@ def _solve_qp(
     ac = np.zeros(rows.nc)
     viol_prev = np.inf
     # the first Newton matrix: the rows violated at c = 0 and, warm, those that carried force
+    # (or those the caller expects, ``active0``)
     guess = (g > 0.0) | (lam > 0.0) if lam0 is not None else None
+    if active0 is not None:
+        guess = (g > 0.0) | active0 if guess is None else guess | active0
     for _ in range(max_outer):
         base = g + lam / rho
         for _ in range(max_newton):
@@ -769,19 +807,7 @@ def _solve_qp_ipm(
         return np.zeros(2 * rows.ng), np.zeros(nc), 0
     b = g / scale
     t = tol / scale
-    # the dual Gram matrix M = AAᵀ, once (rows: 4 entries a pair, 1 a wall)
-    kp = rows.kp
-    indptr = np.concatenate((np.arange(0, 4 * kp + 1, 4), 4 * kp + np.arange(1, nc - kp + 1)))
-    a_mat = sp.csr_matrix(
-        (
-            np.concatenate((rows.pvals.ravel(), rows.wvals)),
-            np.concatenate((rows.pcols.ravel(), rows.wcols)),
-            indptr,
-        ),
-        shape=(nc, 2 * rows.ng),
-    )
-    m_csc = (a_mat @ a_mat.T).tocsc()
-    m_csc.sort_indices()
+    m_csc = rows.gram().copy()  # its diagonal is overwritten below: keep the cached one
     dense = nc <= _DENSE_MAX_IPM
     if dense:
         m_dense = m_csc.toarray()
@@ -842,14 +868,18 @@ def _solve_qp_ipm(
 
 
 def _solve(
-    rows: _Rows, g: np.ndarray, tol: float, lam0: np.ndarray | None
+    rows: _Rows,
+    g: np.ndarray,
+    tol: float,
+    lam0: np.ndarray | None,
+    active0: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The QP of a projection round: the active-set Newton solver with a small budget (it is
     fast when the active set settles quickly, and with a warm start); when that budget is spent,
     the interior point method, then a polish by the active-set solver started from the rows the
     interior point method found active (interior points leave degenerate rows — no force, no
     gap — open by √μ). Returns ``(c, λ)`` (λ None after an unpolished interior point solve)."""
-    c, lam, _ = _solve_qp(rows, g, tol=tol, lam0=lam0)
+    c, lam, _ = _solve_qp(rows, g, tol=tol, lam0=lam0, active0=active0)
     if c is not None:
         return c, lam
     c, lam_ipm, _ = _solve_qp_ipm(rows, g, tol=tol)
@@ -888,8 +918,9 @@ def _project_linearised(
     inside the set |s| ≥ t (|s| ≥ n·s for a unit n), so the result is admissible for every pair
     of the working set.
     ``keys`` = (global grain ids, pair keys i·N + j, N) name the rows for the warm start kept in
-    ``warm`` (a :class:`NeighbourList` with ``warm_start``, or None). Returns False (``st``
-    unchanged) when the QP solver failed.
+    ``warm`` (a :class:`NeighbourList` with ``warm_start``, or None). Returns the pair keys of
+    the rows that carried a positive multiplier (all pair rows with a correction when the
+    solver gives no multipliers), or None (``st`` unchanged) when the QP solver failed.
     """
     ng = p0.shape[0]
     q = p0 + st
@@ -923,11 +954,13 @@ def _project_linearised(
     lam0 = warm._recall("x", row_keys) if warm is not None else None
     c, lam = _solve(rows, g, 1e-11, lam0)
     if c is None:
-        return False
+        return None
     if warm is not None and lam is not None:
         warm._store("x", row_keys, lam)
     st += c.reshape(ng, 2) * d
-    return True
+    kp = li.size
+    carried = lam[:kp] > 0.0 if lam is not None else np.abs(rows.a(c)[:kp]) > 0.0
+    return gi_gj[carried]
 
 
 def remove_approach_velocity(
@@ -946,6 +979,7 @@ def remove_approach_velocity(
     max_iterations: int = 1000,
     relaxation: float = 1.5,
     neighbours: NeighbourList | None = None,
+    guess: np.ndarray | None = None,
 ) -> np.ndarray:
     """Remove the approaching normal velocity of every contact (m/s); returns new velocities.
 
@@ -968,7 +1002,10 @@ def remove_approach_velocity(
     so on return no contact approaches by more than that tolerance and no grain moves into a
     wall. Tangential (sliding) velocities are untouched except through this fallback.
     ``neighbours``: a :class:`NeighbourList` with ``warm_start`` to carry the impulses from call
-    to call (see there); without it every call starts cold.
+    to call (see there); without it every call starts cold. ``guess`` (K,) bool: the contacts
+    expected to carry an impulse (e.g. :attr:`ContactResult.loaded`); the QP's first Newton
+    matrix includes them, which saves refactorisations. It changes the cost, not the answer
+    (to the solver tolerance).
     """
     vel = np.array(v, dtype=np.float64)
     if vel.ndim != 2 or vel.shape[1] != 2:
@@ -1006,6 +1043,11 @@ def remove_approach_velocity(
     i, j = pr[:, 0], pr[:, 1]
     keep = mobile[i] | mobile[j]
     i, j, nm = i[keep], j[keep], nm[keep]
+    if guess is not None:
+        guess = np.asarray(guess, dtype=bool)
+        if guess.shape != (pr.shape[0],):
+            raise InputError(f"guess has shape {guess.shape}: expected ({pr.shape[0]},)")
+        guess = guess[keep]
     speed = float(np.sqrt((vel * vel).sum(axis=1)).max())
     vtol = rtol * speed
 
@@ -1047,7 +1089,10 @@ def remove_approach_velocity(
     )
     warm = neighbours if neighbours is not None and neighbours.warm_start else None
     lam0 = warm._recall("v", row_keys) if warm is not None else None
-    c, lam = _solve(rows, g, 1e-12, lam0)
+    active0 = None
+    if guess is not None:
+        active0 = np.concatenate((guess, np.zeros(wl.size + wh.size, dtype=bool)))
+    c, lam = _solve(rows, g, 1e-12, lam0, active0)
     if c is not None and lam is not None and warm is not None:
         warm._store("v", row_keys, lam)
     if c is not None:

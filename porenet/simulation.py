@@ -213,6 +213,7 @@ class Simulation:
             lx=self.lx,
             y_bounds=self.y_bounds,
             frame_velocity=v.mean(axis=0),
+            guess=contact.loaded,
         )
         new = st.positions + contact.dx
         # re-centre: grains held by contacts or lines moved less than the free ones

@@ -378,3 +378,41 @@ def test_warm_start_agrees_with_cold_and_reset_restores_the_cold_bits():
     a = resolve_contacts(pos, dx, D, lx, yb, neighbours=warm)
     b = resolve_contacts(pos, dx, D, lx, yb, neighbours=NeighbourList(D, lx, warm_start=True))
     assert np.array_equal(a.dx, b.dx)
+
+
+def test_gram_block_is_the_principal_block_of_a_a_transpose():
+    from porenet.contacts import _Rows
+
+    rng = np.random.default_rng(3)
+    ng, kp = 30, 50
+    pa = rng.integers(0, ng, kp)
+    pb = (pa + rng.integers(1, ng, kp)) % ng
+    nrm = rng.normal(size=(kp, 2))
+    nrm /= np.sqrt((nrm**2).sum(1))[:, None]
+    mob = rng.random(ng) > 0.2
+    mob[pa] = True  # every pair row has a mobile grain
+    walls = np.array([1, 4, 7])
+    rows = _Rows(ng, pa, pb, nrm, mob, walls, np.array([1.0, -1.0, 1.0]))
+    a = np.zeros((rows.nc, 2 * ng))
+    np.add.at(a, (np.repeat(np.arange(kp), 4), rows.pcols.ravel()), rows.pvals.ravel())
+    a[kp + np.arange(walls.size), rows.wcols] = rows.wvals
+    m = a @ a.T
+    sel = np.sort(rng.choice(rows.nc, 25, replace=False))
+    block = rows.gram_block(sel, 0.5).toarray()
+    np.testing.assert_allclose(block, m[np.ix_(sel, sel)] + 0.5 * np.eye(sel.size), atol=1e-14)
+    np.testing.assert_allclose(rows.gram().toarray(), m, atol=1e-14)
+
+
+def test_velocity_guess_changes_the_cost_not_the_answer():
+    """``ContactResult.loaded`` as the first active set of the velocity QP: same velocities."""
+    pos, dx, lx, yb = _pile(seed=4, nx=12, ny=8)
+    res = resolve_contacts(pos, dx, D, lx, yb)
+    assert res.loaded.shape == (len(res.pairs),) and res.loaded.any()
+    end = pos + res.dx
+    v = dx / 0.01 + np.random.default_rng(2).normal(size=pos.shape) * 1e-4
+    kw = {"diameter": D, "y_bounds": yb}
+    cold = remove_approach_velocity(v, end, res.pairs, res.normals, **kw)
+    guessed = remove_approach_velocity(v, end, res.pairs, res.normals, guess=res.loaded, **kw)
+    np.testing.assert_allclose(guessed, cold, rtol=0, atol=1e-9 * np.abs(v).max())
+    with pytest.raises(InputError, match="guess has shape"):
+        remove_approach_velocity(v, end, res.pairs, res.normals, guess=res.loaded[:-1], **kw)

@@ -80,13 +80,16 @@ PRESETS = {
         porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
         max_steps=2000,
     ),
+    # the paper's grid, realizations and three porosities plus two between them for the κ(φ)
+    # fit; the step cap and the two sensitivity realizations keep it near an hour on 2 cores
+    # (docs/report/paper/index.md states the wall time)
     "paper": Preset(
         "paper",
         grains=40,
         realizations=5,
-        porosities=(0.57, 0.60, 0.63, 0.66, 0.69, 0.71, 0.74, 0.77, 0.80),
-        max_steps=20000,
-        sensitivity_realizations=5,
+        porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
+        max_steps=10000,
+        sensitivity_realizations=2,
     ),
     # the smallest end-to-end run, for the test suite
     "tiny": Preset(
