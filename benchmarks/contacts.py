@@ -72,7 +72,7 @@ def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list,
     n_contacts = 0
     for _ in range(repeat):
         nl = mod.NeighbourList(d, lx, warm_start=True) if warm else mod.NeighbourList(d, lx)
-        extra = {"neighbours": nl} if warm else {}
+        extra = {"neighbours": nl}  # the velocity projections share the run's solver routes
         t_rc = t_rv = 0.0
         outs = []
         n_contacts = 0

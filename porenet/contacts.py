@@ -38,7 +38,7 @@ wall} (perfectly inelastic, frictionless, equal masses), the same QP and solver.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
@@ -46,6 +46,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
+from porenet.cholesky import PatternCholesky
 from porenet.errors import InputError, require_range
 
 __all__ = [
@@ -69,6 +70,24 @@ _POLISH = 6
 _DENSE_MAX = 200
 #: the same for the interior point matrices (refactorised every iteration)
 _DENSE_MAX_IPM = 50
+#: while a run's projections of one kind go to the interior point method first, every this
+#: many calls the active-set solver is tried again (it is the cheaper one when it succeeds)
+_RETRY_EVERY = 25
+
+
+@dataclass
+class _Route:
+    """Which QP solver a run tries first for one kind of projection (positions or velocities).
+
+    Jammed piles defeat the active-set solver (it spends its budget, then the interior point
+    method and a polish that fails as well run anyway); once that happened, the next calls go
+    to the interior point method directly, with the polish only while it succeeds, and every
+    ``_RETRY_EVERY`` calls the full path is tried again. Held by a :class:`NeighbourList` and
+    cleared by its ``reset()``."""
+
+    ipm_first: bool = False
+    polish: bool = True
+    calls: int = field(default=0)
 
 
 @dataclass(frozen=True)
@@ -160,6 +179,10 @@ class NeighbourList:
     on that state to within the solver tolerance, not bit for bit: a run that must resume
     bit-identically calls :meth:`reset` at the same steps in the resumed and the uninterrupted
     run (e.g. at every checkpoint step). The results never depend on which pairs beyond d(1 + 0.05) the list holds.
+
+    It also carries the run's QP solver routes (:class:`_Route`: a jammed pile goes to the
+    interior point method first), which change the results within the solver tolerance, so
+    the same rule applies: :meth:`reset` at the steps where a resumed run restarts.
     """
 
     def __init__(
@@ -176,9 +199,15 @@ class NeighbourList:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the warm-start multipliers and the Verlet list (the next call starts cold)."""
+        """Forget the warm-start multipliers, the solver routes and the Verlet list (the next
+        call starts cold)."""
         self._ref = None
         self._warm: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._routes = {"x": _Route(), "v": _Route()}
+
+    def route(self, kind: str) -> _Route:
+        """The QP solver route of the run's position (``"x"``) or velocity (``"v"``) projections."""
+        return self._routes[kind]
 
     def _recall(self, kind: str, keys: np.ndarray) -> np.ndarray | None:
         """Stored multipliers of ``kind`` for the row ``keys`` (0 for unknown rows), or None."""
@@ -407,7 +436,21 @@ def resolve_contacts(
                 keys = (grains, wi.astype(np.int64) * n + wj, n)
                 warm = neighbours if (first and neighbours.warm_start) else None
                 round_keys = _project_linearised(
-                    p0, st, li, lj, wshift, wsep0, mob, d, target, dist_ok, ylo, yhi, keys, warm
+                    p0,
+                    st,
+                    li,
+                    lj,
+                    wshift,
+                    wsep0,
+                    mob,
+                    d,
+                    target,
+                    dist_ok,
+                    ylo,
+                    yhi,
+                    keys,
+                    warm,
+                    neighbours.route("x"),
                 )
                 if round_keys is not None:
                     loaded_keys = round_keys
@@ -529,6 +572,25 @@ class _Rows:
         self.wcols = 2 * wg + 1
         self.wvals = np.asarray(wsign, dtype=np.float64)
         self._gram: sp.csc_matrix | None = None
+        self._cholesky: PatternCholesky | None = None
+        self._layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def gram_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row, column) of every stored entry of :meth:`gram` and the positions of its
+        diagonal entries."""
+        if self._layout is None:
+            m = self.gram()
+            col = np.repeat(np.arange(self.nc), np.diff(m.indptr))
+            self._layout = (m.indices, col, np.flatnonzero(m.indices == col))
+        return self._layout
+
+    def cholesky(self) -> PatternCholesky:
+        """A :class:`~porenet.cholesky.PatternCholesky` on the pattern of :meth:`gram` (the
+        interior point matrices M + diag(s/λ)): ordered and analysed once per system."""
+        if self._cholesky is None:
+            m = self.gram()
+            self._cholesky = PatternCholesky(m.indptr, m.indices)
+        return self._cholesky
 
     def gram(self) -> sp.csc_matrix:
         """M = AAᵀ (nc × nc, symmetric, CSC with sorted indices), built once per system.
@@ -587,6 +649,30 @@ class _Rows:
             ((self.pvals * c[self.pcols]).sum(axis=1), self.wvals * c[self.wcols])
         )
 
+    def _masked_gram_solver(self, sel: np.ndarray, shift: float):
+        """A solver for M[sel][:, sel] + shift·I through the system's :class:`PatternCholesky`
+        (already analysed by the interior point method): the full pattern with the rows and
+        columns outside ``sel`` replaced by identity rows, a numeric refactorisation only. The
+        factor object holds one factorisation; a solver whose values are no longer the current
+        ones refactorises them first."""
+        chol = self._cholesky
+        assert chol is not None
+        rows_e, cols_e, diag = self.gram_layout()
+        on = np.zeros(self.nc, dtype=bool)
+        on[sel] = True
+        data = np.where(on[rows_e] & on[cols_e], self.gram().data, 0.0)
+        data[diag] += np.where(on, shift, 1.0)
+        version = [chol.factor(data)]
+        full = np.zeros(self.nc)
+
+        def solve(r: np.ndarray) -> np.ndarray:
+            if chol.version != version[0]:
+                version[0] = chol.factor(data)
+            full[sel] = r
+            return chol.solve(full)[sel]
+
+        return solve
+
     def newton_solver(self, active: np.ndarray, rho: float):
         """A solver for (I + ρ A_SᵀA_S) x = b over the rows S = ``active`` (bool).
 
@@ -621,18 +707,22 @@ class _Rows:
             # fewer rows than coordinates: the same solve through the dual (Woodbury),
             # (I + ρAᵀA)⁻¹ = I − Aᵀ(AAᵀ + I/ρ)⁻¹A, a smaller sparse SPD factorisation whose
             # matrix is a principal block of the system's Gram matrix
-            lu = spla.splu(
-                self.gram_block(np.concatenate((rp, kp + rw)), 1.0 / rho),
-                permc_spec="MMD_AT_PLUS_A",
-                diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True},
-            )
+            sel = np.concatenate((rp, kp + rw))
+            if self._cholesky is not None:
+                dual_solve = self._masked_gram_solver(sel, 1.0 / rho)
+            else:
+                dual_solve = spla.splu(
+                    self.gram_block(sel, 1.0 / rho),
+                    permc_spec="MMD_AT_PLUS_A",
+                    diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True},
+                ).solve
             pc, pv = self.pcols[rp], self.pvals[rp]
             wc, wv = self.wcols[rw], self.wvals[rw]
             n2 = 2 * self.ng
 
             def solve_dual(b: np.ndarray) -> np.ndarray:
-                y = lu.solve(np.concatenate(((pv * b[pc]).sum(axis=1), wv * b[wc])))
+                y = dual_solve(np.concatenate(((pv * b[pc]).sum(axis=1), wv * b[wc])))
                 x = b - np.bincount(pc.ravel(), (pv * y[:npr, None]).ravel(), minlength=n2)
                 if nw:
                     x -= np.bincount(wc, wv * y[npr:], minlength=n2)
@@ -739,7 +829,10 @@ def _solve_qp(
                 except (np.linalg.LinAlgError, RuntimeError):
                     return None, lam, len(cache)
                 cache[key] = solve
-            delta = -solve(grad)
+            try:  # a sparse factorisation may report a zero pivot only when it is used
+                delta = -solve(grad)
+            except RuntimeError:
+                return None, lam, len(cache)
             ad = rows.a(delta)
             r1 = r - ad
             if np.array_equal(r1 > 0.0, act) or float(np.abs(delta).max()) <= 1e-3 * tol:
@@ -807,16 +900,16 @@ def _solve_qp_ipm(
         return np.zeros(2 * rows.ng), np.zeros(nc), 0
     b = g / scale
     t = tol / scale
-    m_csc = rows.gram().copy()  # its diagonal is overwritten below: keep the cached one
+    m_csc = rows.gram()
     dense = nc <= _DENSE_MAX_IPM
     if dense:
         m_dense = m_csc.toarray()
         diag0 = np.diag(m_dense).copy()
     else:
-        # positions of the diagonal entries in the CSC data (every diagonal entry exists: ≥ 1)
-        col_of = np.repeat(np.arange(nc), np.diff(m_csc.indptr))
-        diag_pos = np.flatnonzero(m_csc.indices == col_of)
+        diag_pos = rows.gram_layout()[2]  # every diagonal entry exists (≥ 1)
         diag0 = m_csc.data[diag_pos].copy()
+        m_data = m_csc.data.copy()
+        chol = rows.cholesky()  # one symbolic factorisation, numeric ones per iteration
 
     def mv(x: np.ndarray) -> np.ndarray:
         return rows.a(rows.at(x))
@@ -841,25 +934,24 @@ def _solve_qp_ipm(
                     return sla.cho_solve(cf, r, check_finite=False)
 
             else:
-                m_csc.data[diag_pos] = diag0 + dg
-                solve = spla.splu(
-                    m_csc,
-                    permc_spec="MMD_AT_PLUS_A",
-                    diag_pivot_thresh=0.0,
-                    options={"SymmetricMode": True},
-                ).solve
+                m_data[diag_pos] = diag0 + dg
+                chol.factor(m_data)
+                solve = chol.solve
         except (np.linalg.LinAlgError, RuntimeError):
             return None, lam, it
 
         # M Δλ − Δs = −rp, s Δλ + λ Δs = −rc, for the affine and the corrected rc
         rc = lam * s
-        dl_a = solve(-rp - rc / lam)
-        ds_a = (-rc - s * dl_a) / lam
-        a_p = min(_max_step(lam, dl_a), _max_step(s, ds_a))
-        mu_aff = float((lam + a_p * dl_a) @ (s + a_p * ds_a)) / nc
-        sigma = (mu_aff / mu) ** 3 if mu > 0.0 else 0.0
-        rc = lam * s + dl_a * ds_a - sigma * mu
-        dl = solve(-rp - rc / lam)
+        try:  # a sparse factorisation may report a zero pivot only when it is used
+            dl_a = solve(-rp - rc / lam)
+            ds_a = (-rc - s * dl_a) / lam
+            a_p = min(_max_step(lam, dl_a), _max_step(s, ds_a))
+            mu_aff = float((lam + a_p * dl_a) @ (s + a_p * ds_a)) / nc
+            sigma = (mu_aff / mu) ** 3 if mu > 0.0 else 0.0
+            rc = lam * s + dl_a * ds_a - sigma * mu
+            dl = solve(-rp - rc / lam)
+        except RuntimeError:
+            return None, lam, it
         ds = (-rc - s * dl) / lam
         step = 0.99 * min(_max_step(lam, dl), _max_step(s, ds))
         lam = lam + step * dl
@@ -873,22 +965,49 @@ def _solve(
     tol: float,
     lam0: np.ndarray | None,
     active0: np.ndarray | None = None,
+    route: _Route | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The QP of a projection round: the active-set Newton solver with a small budget (it is
     fast when the active set settles quickly, and with a warm start); when that budget is spent,
     the interior point method, then a polish by the active-set solver started from the rows the
     interior point method found active (interior points leave degenerate rows — no force, no
-    gap — open by √μ). Returns ``(c, λ)`` (λ None after an unpolished interior point solve)."""
+    gap — open by √μ). With a ``route`` (:class:`_Route`) that says so, the interior point
+    method alone (see there). Returns ``(c, λ)``, λ the interior point multipliers of its
+    active rows after an unpolished interior point solve; ``(None, None)`` when all failed."""
+    if route is not None and route.ipm_first:
+        route.calls += 1
+        if route.calls % _RETRY_EVERY:
+            c, lam = _solve_ipm_polished(rows, g, tol, route)
+            if c is not None:
+                return c, lam
     c, lam, _ = _solve_qp(rows, g, tol=tol, lam0=lam0, active0=active0)
     if c is not None:
+        if route is not None:
+            route.ipm_first = False
         return c, lam
+    if route is not None and not route.ipm_first:
+        route.ipm_first, route.calls = True, 0
+    if route is not None:
+        route.polish = True
+    return _solve_ipm_polished(rows, g, tol, route)
+
+
+def _solve_ipm_polished(
+    rows: _Rows, g: np.ndarray, tol: float, route: _Route | None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The interior point method, then the polish by the active-set solver (cheap: its
+    Newton matrices are numeric refactorisations of the interior point pattern), unless the
+    ``route`` says the last polish failed."""
     c, lam_ipm, _ = _solve_qp_ipm(rows, g, tol=tol)
     if c is None:
         return None, None
-    c2, lam2, _ = _solve_qp(rows, g, tol=tol, lam0=lam_ipm, max_factorisations=_POLISH)
-    if c2 is not None:
-        return c2, lam2
-    return c, None  # admissible to tol; degenerate rows may stay open by √μ
+    if route is None or route.polish:
+        c2, lam2, _ = _solve_qp(rows, g, tol=tol, lam0=lam_ipm, max_factorisations=_POLISH)
+        if route is not None:
+            route.polish = c2 is not None
+        if c2 is not None:
+            return c2, lam2
+    return c, lam_ipm  # admissible to tol; degenerate rows may stay open by √μ
 
 
 def _project_linearised(
@@ -906,7 +1025,8 @@ def _project_linearised(
     yhi: float,
     keys: tuple[np.ndarray, np.ndarray, int],
     warm: NeighbourList | None,
-) -> bool:
+    route: _Route | None = None,
+) -> np.ndarray | None:
     """One Newton round of the projection on a working set (grain-local arrays; ``st`` updated).
 
     Linearises every pair constraint at the current end positions q = p0 + st,
@@ -919,8 +1039,7 @@ def _project_linearised(
     of the working set.
     ``keys`` = (global grain ids, pair keys i·N + j, N) name the rows for the warm start kept in
     ``warm`` (a :class:`NeighbourList` with ``warm_start``, or None). Returns the pair keys of
-    the rows that carried a positive multiplier (all pair rows with a correction when the
-    solver gives no multipliers), or None (``st`` unchanged) when the QP solver failed.
+    the rows that carried a positive multiplier, or None (``st`` unchanged) when the QP solver failed.
     """
     ng = p0.shape[0]
     q = p0 + st
@@ -952,15 +1071,14 @@ def _project_linearised(
     grains, gi_gj, n = keys
     row_keys = np.concatenate((gi_gj, n * n + 2 * grains[wl], n * n + 2 * grains[wh] + 1))
     lam0 = warm._recall("x", row_keys) if warm is not None else None
-    c, lam = _solve(rows, g, 1e-11, lam0)
+    c, lam = _solve(rows, g, 1e-11, lam0, route=route)
     if c is None:
         return None
     if warm is not None and lam is not None:
         warm._store("x", row_keys, lam)
     st += c.reshape(ng, 2) * d
-    kp = li.size
-    carried = lam[:kp] > 0.0 if lam is not None else np.abs(rows.a(c)[:kp]) > 0.0
-    return gi_gj[carried]
+    assert lam is not None  # _solve gives multipliers with every solution
+    return gi_gj[lam[: li.size] > 0.0]
 
 
 def remove_approach_velocity(
@@ -1092,7 +1210,8 @@ def remove_approach_velocity(
     active0 = None
     if guess is not None:
         active0 = np.concatenate((guess, np.zeros(wl.size + wh.size, dtype=bool)))
-    c, lam = _solve(rows, g, 1e-12, lam0, active0)
+    route = neighbours.route("v") if neighbours is not None else None
+    c, lam = _solve(rows, g, 1e-12, lam0, active0, route)
     if c is not None and lam is not None and warm is not None:
         warm._store("v", row_keys, lam)
     if c is not None:

@@ -46,6 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from porenet.cholesky import import_petsc
 from porenet.errors import InputError, SolverError, require
 
 #: reservoir markers in ``Throats.pores`` (must equal ``porenet.throats.INLET/OUTLET``)
@@ -279,26 +280,6 @@ class _PetscMatrix:
             self.mat.assemble()
 
 
-def _import_petsc() -> Any:
-    """petsc4py's PETSc module. On the PyPI-wheel route the wheel's bootstrap package
-    ``dolfinx_solver`` must be imported first: it loads the MPI runtime (``mpi4py.MPI``)
-    that the vendored petsc4py links against (``from petsc4py import PETSc`` alone fails with
-    ``libmpi.so.12: cannot open shared object file``). It does not import dolfinx."""
-    try:
-        import dolfinx_solver  # noqa: F401  (wheel route only; orders MPI first)
-    except ImportError:
-        pass
-    try:
-        from petsc4py import PETSc
-    except ImportError as exc:  # pragma: no cover - depends on the installation
-        raise InputError(
-            "flow backend 'petsc' needs petsc4py: on Debian/Ubuntu `apt-get install "
-            "python3-petsc4py` (venv with --system-site-packages); with pip "
-            "`pip install -e .[wheels]`; or choose flow.backend = 'scipy'"
-        ) from exc
-    return PETSc
-
-
 class PressureSolver:
     """Solves the network pressure once per time step, reusing structure and preconditioner.
 
@@ -473,7 +454,7 @@ class PressureSolver:
     ) -> tuple[np.ndarray, int, bool, float]:
         rhs = c_in * p_in + c_out * p_out
         if self._petsc is None:
-            self._petsc = _import_petsc()
+            self._petsc = import_petsc()
         PETSc = self._petsc
         if self._ksp is None:
             self._setup_ksp()

@@ -14,7 +14,8 @@ One step (all SI units):
 6. update the steady-state measure: the largest centre-of-mass-frame displacement over the
    last ``steady_window`` steps.
 
-Resume identity: the linear solver is rebuilt at every checkpoint step in every run, and the
+Resume identity: the linear solver is rebuilt, and the contact solver routes (which QP method a
+jammed pile goes to first) are cleared, at every checkpoint step in every run, and the
 checkpoint carries the triangulation and the warm-start pressure, so a resumed run repeats the
 uninterrupted run bit for bit.
 """
@@ -152,6 +153,7 @@ class Simulation:
         cfg, st = self.config, self.state
         if st.step % cfg.run.checkpoint_every == 0:
             self._solver = self._new_solver()  # resume identity, see module docstring
+            self.neighbours.reset()  # its solver routes too
         t0 = time.perf_counter()
         try:
             flips = self._retriangulate()
@@ -214,6 +216,7 @@ class Simulation:
             y_bounds=self.y_bounds,
             frame_velocity=v.mean(axis=0),
             guess=contact.loaded,
+            neighbours=self.neighbours,
         )
         new = st.positions + contact.dx
         # re-centre: grains held by contacts or lines moved less than the free ones

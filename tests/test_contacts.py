@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -198,8 +200,11 @@ def test_neighbour_list_reuse_matches_fresh_search():
     sweeps = 0
     for _ in range(30):
         dx = rng.normal(size=pos.shape) * 0.04 * D
+        # a fresh list with the same solver routes (the only other state a list carries)
+        fresh = NeighbourList(D, lx)
+        fresh._routes = copy.deepcopy(nl._routes)
         a = resolve_contacts(pos, dx, D, lx, (0.0, ly), neighbours=nl)
-        b = resolve_contacts(pos, dx, D, lx, (0.0, ly))
+        b = resolve_contacts(pos, dx, D, lx, (0.0, ly), neighbours=fresh)
         assert np.array_equal(a.dx, b.dx)  # bit-identical (resume identity)
         assert np.array_equal(a.pairs, b.pairs)
         sweeps += a.n_iterations
@@ -416,3 +421,25 @@ def test_velocity_guess_changes_the_cost_not_the_answer():
     np.testing.assert_allclose(guessed, cold, rtol=0, atol=1e-9 * np.abs(v).max())
     with pytest.raises(InputError, match="guess has shape"):
         remove_approach_velocity(v, end, res.pairs, res.normals, guess=res.loaded[:-1], **kw)
+
+
+def test_jammed_route_goes_to_the_interior_point_method_with_the_same_answer(monkeypatch):
+    """When the active-set solver fails (here forced by a zero budget), the run's route sends
+    the next projections to the interior point method first; the answers agree with the
+    cold path to the solver tolerance, and reset() clears the route."""
+    import porenet.contacts as contacts
+
+    pos, dx, lx, yb = _pile(seed=4, nx=12, ny=8)
+    cold = resolve_contacts(pos, dx, D, lx, yb)
+    nl = NeighbourList(D, lx)
+    monkeypatch.setattr(contacts, "_BUDGET", 1)
+    monkeypatch.setattr(contacts, "_POLISH", 1)
+    first = resolve_contacts(pos, dx, D, lx, yb, neighbours=nl)
+    assert nl.route("x").ipm_first
+    again = resolve_contacts(pos, dx, D, lx, yb, neighbours=nl)
+    for res in (first, again):
+        assert res.converged and res.n_scaled_back == 0
+        _check_admissible(pos, res.dx, lx, yb)
+        np.testing.assert_allclose(res.dx, cold.dx, rtol=0, atol=1e-6 * D)
+    nl.reset()
+    assert not nl.route("x").ipm_first
