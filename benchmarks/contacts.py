@@ -3,7 +3,8 @@
     # 1. record the contact calls of S steps of a run resumed from a checkpoint
     .venv/bin/python benchmarks/contacts.py capture CHECKPOINT_DIR --steps 50 --trace T.npz
     # 2. replay them (timing, admissibility, agreement with another implementation)
-    .venv/bin/python benchmarks/contacts.py replay T.npz [--module /path/to/other_contacts.py]
+    .venv/bin/python benchmarks/contacts.py replay T.npz [--module /path/to/other_contacts.py] \
+        [--json benchmarks/results/contacts.json --label NAME]
     # or step a checkpoint and report ms per step of the dynamics part
     .venv/bin/python benchmarks/contacts.py step CHECKPOINT_DIR --steps 50 [--module OTHER.py]
 
@@ -107,16 +108,36 @@ def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list,
     return best_rc, best_rv, outs, n_contacts
 
 
-def replay(trace: str, module: str | None, repeat: int, warm: bool) -> None:
+def replay(
+    trace: str,
+    module: str | None,
+    repeat: int,
+    warm: bool,
+    json_path: str | None = None,
+    label: str | None = None,
+) -> None:
     tr = dict(np.load(trace))
     n = int(tr["n_calls"])
     mods = [("current" + (" (warm start)" if warm else ""), contacts)]
     if module:
         mods.append((module, _module(module)))
     results = {}
+    record: dict = {
+        "trace": label or Path(trace).name,
+        "calls": n,
+        "grains": len(tr["0_positions"]),
+        "repeat": repeat,
+        "ms_per_step": {},
+    }
     for name, mod in mods:
         t_rc, t_rv, outs, nc = _replay(mod, tr, repeat, warm and mod is contacts)
         results[name] = outs
+        record["contacts_per_step"] = nc / n
+        record["ms_per_step"][name if mod is contacts else "other"] = {
+            "resolve_contacts": t_rc / n * 1e3,
+            "remove_approach_velocity": t_rv / n * 1e3,
+            "total": (t_rc + t_rv) / n * 1e3,
+        }
         print(
             f"{name}: {n} calls, {len(tr['0_positions'])} grains, {nc / n:.0f} contacts/step: "
             f"resolve_contacts {t_rc / n * 1e3:.2f} ms, remove_approach_velocity "
@@ -129,6 +150,25 @@ def replay(trace: str, module: str | None, repeat: int, warm: bool) -> None:
         vs = max(float(np.abs(tr[f"{k}_v"]).max()) for k in range(n))
         dv = max(float(np.abs(x[1] - y[1]).max()) for x, y in zip(a, b, strict=True))
         print(f"max |dx_current - dx_other| = {ddx / d:.3g} d; max |v diff| = {dv / vs:.3g} max|v|")
+        record["other_module"] = Path(module).name
+        record["speed_up"] = (
+            record["ms_per_step"]["other"]["total"] / record["ms_per_step"][mods[0][0]]["total"]
+        )
+        record["max_dx_difference_over_d"] = ddx / d
+        record["max_v_difference_over_max_v"] = dv / vs
+    if json_path:
+        _append_json(Path(json_path), record)
+
+
+def _append_json(path: Path, record: dict) -> None:
+    """Add ``record`` to the list in ``path`` (replacing an entry for the same trace)."""
+    import json
+
+    from porenet.io import write_json_atomic
+
+    rows = json.loads(path.read_text()) if path.is_file() else []
+    rows = [r for r in rows if r.get("trace") != record["trace"]] + [record]
+    write_json_atomic(path, rows)
 
 
 def _module(path: str):
@@ -172,6 +212,10 @@ def main() -> None:
     r.add_argument("--module")
     r.add_argument("--repeat", type=int, default=3)
     r.add_argument("--warm", action="store_true", help="NeighbourList(warm_start=True)")
+    r.add_argument(
+        "--json", help="append the timings to this JSON list (e.g. results/contacts.json)"
+    )
+    r.add_argument("--label", help="name of the trace in the JSON (default: its file name)")
     s = sub.add_parser("step")
     s.add_argument("run_dir")
     s.add_argument("--steps", type=int, default=50)
@@ -180,7 +224,7 @@ def main() -> None:
     if args.cmd == "capture":
         capture(args.run_dir, args.steps, args.trace)
     elif args.cmd == "replay":
-        replay(args.trace, args.module, args.repeat, args.warm)
+        replay(args.trace, args.module, args.repeat, args.warm, args.json, args.label)
     else:
         step(args.run_dir, args.steps, args.module)
 

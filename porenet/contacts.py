@@ -18,6 +18,9 @@ Lagrangian method with semismooth Newton inner steps (fast when the active set s
 factorisations), and when that exceeds a small budget, by a primal–dual interior point method
 (robust for near-degenerate jammed piles, where redundant contacts make the multipliers
 non-unique) polished by the Newton solver; only if both fail do plain Jacobi sweeps take over.
+The interior point matrices share one pattern per QP: PETSc's Cholesky analyses it once
+(:mod:`porenet.cholesky`). A run whose QPs keep defeating the Newton solver (jammed piles) goes
+to the interior point method first (the solver routes of :class:`NeighbourList`).
 Rounds repeat until every pair distance is ≥ d(1 − tol/2). Pair candidates come from a Verlet
 list (:class:`NeighbourList`, a periodic :class:`scipy.spatial.cKDTree`) that contains every
 pair closer than d + 2·m + 0.05d, m ≥ the largest final displacement (rebuilt if corrections
