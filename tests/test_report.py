@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from porenet.cli import main as porenet_main
@@ -113,3 +114,23 @@ def test_sweep_under_mpirun_spreads_runs_over_ranks(tmp_path):
         for s in (1, 2)
     ]
     assert len(provs) == 4
+
+
+def test_extended_runs_equal_runs_started_with_the_longer_cap(tmp_path):
+    from porenet.io import read_npz
+    from porenet.params import SimulationConfig
+    from porenet.runner import start_run
+    from verification.report import extend_runs
+
+    base = {"network.nx": 6, "network.ny": 6, "run.checkpoint_every": 4}
+    short = SimulationConfig().with_overrides({**base, "run.max_steps": 8})
+    long = SimulationConfig().with_overrides({**base, "run.max_steps": 14})
+    start_run(short, tmp_path / "short")
+    start_run(long, tmp_path / "long")
+    before = (tmp_path / "short" / "summary.json").read_text()
+    extend_runs([tmp_path / "short"], [tmp_path / "ext"], 14, jobs=1)
+    assert (tmp_path / "short" / "summary.json").read_text() == before  # source untouched
+    a = read_npz(tmp_path / "ext" / "state_final.npz")["positions"]
+    b = read_npz(tmp_path / "long" / "state_final.npz")["positions"]
+    assert np.array_equal(a, b)
+    assert json.loads((tmp_path / "ext" / "summary.json").read_text())["steps"] == 14

@@ -13,7 +13,9 @@ permeability curve, or the paper's text (quoted as such).
 from __future__ import annotations
 
 import json
+import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -32,7 +34,8 @@ from porenet.analysis import (
 from porenet.curve import PermeabilityCurve
 from porenet.io import provenance, read_npz, write_json_atomic, write_text_atomic
 from porenet.params import SimulationConfig
-from porenet.sweep import run_folder, run_sweep, tasks_for
+from porenet.runner import resume_run
+from porenet.sweep import is_finished, run_folder, run_sweep, tasks_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -196,6 +199,32 @@ def _line_crowding(config: SimulationConfig, folders: list[Path]) -> dict:
     }
 
 
+def _resume_to(args: tuple[Path, int]) -> str:
+    return resume_run(args[0], max_steps=args[1])["status"]
+
+
+def extend_runs(sources: list[Path], targets: list[Path], max_steps: int, jobs: int) -> None:
+    """Continue copies of the finished runs ``sources`` to ``max_steps`` in ``targets``
+    (resumed from their last checkpoint: bit-identical to runs started with that cap). Targets
+    that already hold a finished run are kept; the sources are never changed."""
+    todo = []
+    for src, dst in zip(sources, targets, strict=True):
+        if is_finished(dst):
+            continue
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst)
+        for name in ("summary.json", "state_final.npz"):
+            (dst / name).unlink(missing_ok=True)
+        todo.append((dst, max_steps))
+    if jobs > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            list(pool.map(_resume_to, todo))
+    else:
+        for task in todo:
+            _resume_to(task)
+
+
 def run_makespan(runs: Path) -> dict:
     """Wall time over which the run folders under ``runs`` were computed, from their file times:
     the first ``config.toml`` (written when a run starts) to the last ``summary.json`` (written
@@ -295,10 +324,16 @@ def build_report(
     sens_seeds = seeds[: preset.sensitivity_realizations]
     sens_rows = []
 
-    def sens_case(label: str, overrides: dict):
+    def sens_case(label: str, overrides: dict, extend_to: int | None = None):
         cfg = config.with_overrides(overrides)
         folder = runs / "sensitivity" / label
-        run_sweep(cfg, tasks_for(folder, [sens_phi], len(sens_seeds)), jobs=jobs)
+        if extend_to is None:
+            run_sweep(cfg, tasks_for(folder, [sens_phi], len(sens_seeds)), jobs=jobs)
+        else:
+            sources = [run_folder(main_runs, sens_phi, s) for s in sens_seeds]
+            extend_runs(
+                sources, [run_folder(folder, sens_phi, s) for s in sens_seeds], extend_to, jobs
+            )
         folders = [run_folder(folder, sens_phi, s) for s in sens_seeds]
         h = mean_histogram(
             _angles_for(folders, d, lx_of.get(sens_phi, cfg.box[0]), DEFAULT_DELTA), bins=36
@@ -342,7 +377,7 @@ def build_report(
     )
     # not a numerical parameter but the question whether the cap is late enough: the same runs
     # twice as long
-    sens_rows.append(sens_case("step_cap_x2", {"run.max_steps": 2 * preset.max_steps}))
+    sens_rows.append(sens_case("step_cap_x2", {}, extend_to=2 * preset.max_steps))
     alt_curve = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
     if alt_curve.is_file():
         sens_rows.append(sens_case("cell_length_2w", {"curve": str(alt_curve)}))
@@ -582,8 +617,9 @@ def _markdown(r: ReportData) -> str:
         "the grains are overdamped); `reservoirs_at_outermost_grains` ties the reservoir "
         "pressures to the outermost grains instead of the inlet/outlet lines (DESIGN §3.8); "
         "`cell_length_2w` uses the permeability curve computed with l_cell = 2w "
-        "(`porenet/data/permeability_curve_l2w.json`); `step_cap_x2` runs the same realizations to "
-        "twice the step cap (deterministic: their first half is the main runs' trajectory), "
+        "(`porenet/data/permeability_curve_l2w.json`); `step_cap_x2` continues the main runs of these "
+        "realizations from their last checkpoint to twice the step cap (bit-identical to runs "
+        "started with that cap), "
         "which shows how far the state at the cap is from a steady one. "
         "κ_macro/κ0 of each case is relative to "
         "its own curve's κ0. Differences between cases are to be read against the spread "
