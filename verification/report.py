@@ -630,7 +630,12 @@ def _markdown(r: ReportData) -> str:
         delta_table.to_markdown(),
         "",
     ]
-    lines += ["## Comparison with the paper", "", _discussion(preset, peaks, fit, kstats), ""]
+    lines += [
+        "## Comparison with the paper",
+        "",
+        _discussion(preset, peaks, fit, kstats, sens_rows),
+        "",
+    ]
     lines += [
         "## Provenance",
         "",
@@ -716,7 +721,27 @@ def _peak_discussion(peaks, interior_peaks) -> str:
     return " ".join(text)
 
 
-def _discussion(preset, peaks, fit, kstats) -> str:
+def _step_cap_effect(sens_rows: list) -> str | None:
+    """One sentence on how much doubling the step cap moved κ and the contacts, or None."""
+    rows = {r[0]: r for r in sens_rows}
+    if "reference" not in rows or "step_cap_x2" not in rows:
+        return None
+    ref, ext = rows["reference"], rows["step_cap_x2"]
+    dk = ext[2] / ref[2] - 1.0
+    dc = ext[3] / ref[3] - 1.0
+    return (
+        f"Doubling the step cap (sensitivity case `step_cap_x2`) changes κ_macro/κ0 by "
+        f"{100 * dk:+.1f} % and the number of touching pairs by {100 * dc:+.1f} %: "
+        + (
+            "the layer is still compacting at the cap, so every number here describes a "
+            "transient at a fixed step count, not the paper's steady state."
+            if abs(dk) > 0.05 or abs(dc) > 0.05
+            else "within 5 %, so the states at the cap are close to steady in these measures."
+        )
+    )
+
+
+def _discussion(preset, peaks, fit, kstats, sens_rows) -> str:
     parts = []
     if preset.grains < 40 or preset.realizations < 5:
         parts.append(
@@ -758,6 +783,9 @@ def _discussion(preset, peaks, fit, kstats) -> str:
         "before the cap: where it exceeds the ± s.e., the numbers describe a transient, not a "
         "steady state, and a larger step cap is needed."
     )
+    effect = _step_cap_effect(sens_rows)
+    if effect:
+        parts.append(effect)
     parts.append(
         f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
         f"against the paper's a = {PAPER['a']}, b = {PAPER['b']}; the porosity where "
