@@ -41,7 +41,7 @@ wall} (perfectly inelastic, frictionless, equal masses), the same QP and solver.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
@@ -90,7 +90,7 @@ class _Route:
 
     ipm_first: bool = False
     polish: bool = True
-    calls: int = field(default=0)
+    calls: int = 0
 
 
 @dataclass(frozen=True)
@@ -595,6 +595,20 @@ class _Rows:
             self._cholesky = PatternCholesky(m.indptr, m.indices)
         return self._cholesky
 
+    @classmethod
+    def with_walls(cls, ng, pa, pb, nrm, mob, low: np.ndarray, high: np.ndarray) -> _Rows:
+        """The pair rows and the wall rows of the grains ``low`` (bottom wall, σ = +1) and
+        ``high`` (top wall, σ = −1), in that order."""
+        return cls(
+            ng,
+            pa,
+            pb,
+            nrm,
+            mob,
+            np.concatenate((low, high)),
+            np.concatenate((np.ones(low.size), -np.ones(high.size))),
+        )
+
     def gram(self) -> sp.csc_matrix:
         """M = AAᵀ (nc × nc, symmetric, CSC with sorted indices), built once per system.
 
@@ -1058,15 +1072,7 @@ def _project_linearised(
     nrm = sep / norm[:, None]
     wl = np.flatnonzero(mob & (q[:, 1] < ylo + _BAND * d))
     wh = np.flatnonzero(mob & (q[:, 1] > yhi - _BAND * d))
-    rows = _Rows(
-        ng,
-        li,
-        lj,
-        nrm,
-        mob,
-        np.concatenate((wl, wh)),
-        np.concatenate((np.ones(wl.size), -np.ones(wh.size))),
-    )
+    rows = _Rows.with_walls(ng, li, lj, nrm, mob, wl, wh)
     gp = target - dist
     ok = dist >= dist_ok
     gp[ok] = np.minimum(gp[ok], 0.0)
@@ -1188,15 +1194,7 @@ def remove_approach_velocity(
     on_high[high] = True
     wl = np.flatnonzero(on_low[grains] & mob)
     wh = np.flatnonzero(on_high[grains] & mob)
-    rows = _Rows(
-        grains.size,
-        li,
-        lj,
-        nm,
-        mob,
-        np.concatenate((wl, wh)),
-        np.concatenate((np.ones(wl.size), -np.ones(wh.size))),
-    )
+    rows = _Rows.with_walls(grains.size, li, lj, nm, mob, wl, wh)
     v0 = free[grains] / speed
     g = np.concatenate(
         (

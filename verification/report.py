@@ -671,6 +671,11 @@ def _peak_agreement(phi: float, pk) -> bool | None:
     return None
 
 
+def _phis(porosities) -> str:
+    """ "0.57, 0.71" for a list of porosities."""
+    return ", ".join(f"{p:.2f}" for p in porosities)
+
+
 def _peak_discussion(peaks, interior_peaks) -> str:
     """What the histograms show against the paper, generated from the peak positions."""
     text = []
@@ -678,13 +683,9 @@ def _peak_discussion(peaks, interior_peaks) -> str:
     agree = [p for p, v in verdict.items() if v is not None and bool(v)]
     differ = [p for p, v in verdict.items() if v is not None and not bool(v)]
     if agree:
-        text.append(
-            "Our peaks agree with the paper's description at φ = "
-            + ", ".join(f"{p:.2f}" for p in agree)
-            + "."
-        )
+        text.append("Our peaks agree with the paper's description at φ = " + _phis(agree) + ".")
     if differ:
-        text.append("They differ at φ = " + ", ".join(f"{p:.2f}" for p in differ) + ".")
+        text.append("They differ at φ = " + _phis(differ) + ".")
     hexagonal = [
         p
         for p, pk in peaks.items()
@@ -692,7 +693,7 @@ def _peak_discussion(peaks, interior_peaks) -> str:
     ]
     if hexagonal:
         text.append(
-            "At φ = " + ", ".join(f"{p:.2f}" for p in hexagonal) + " the highest peak sits at 0° "
+            "At φ = " + _phis(hexagonal) + " the highest peak sits at 0° "
             "or 60°, the directions of close-packed (hexagonal) rows; 0° is also the direction "
             "of grains resting side by side on the inlet or outlet line."
         )
@@ -709,13 +710,13 @@ def _peak_discussion(peaks, interior_peaks) -> str:
     if moved:
         text.append(
             "Leaving out the rows held by the lines moves the highest peak at φ = "
-            + ", ".join(f"{p:.2f}" for p in moved)
+            + _phis(moved)
             + "."
         )
     if same:
         text.append(
             "Leaving them out keeps the highest peak in place at φ = "
-            + ", ".join(f"{p:.2f}" for p in same)
+            + _phis(same)
             + ", so there the pattern is not only the lines' doing."
         )
     return " ".join(text)
@@ -755,7 +756,7 @@ def _discussion(preset, peaks, fit, kstats, sens_rows) -> str:
     if not_steady:
         parts.append(
             "Runs that hit the step cap before the steady-state criterion: φ = "
-            + ", ".join(f"{p:.2f}" for p in not_steady)
+            + _phis(not_steady)
             + "; their statistics describe the state at the cap."
         )
     crowd = {
