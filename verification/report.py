@@ -306,7 +306,10 @@ def build_report(
         f"report[{preset.name}]: {len(preset.porosities)} porosities × {preset.realizations} "
         f"realizations, {preset.grains}×{preset.grains} grains → {main_runs}"
     )
-    run_sweep(config, tasks_for(main_runs, list(preset.porosities), preset.realizations), jobs=jobs)
+    # higher porosities take more steps to settle: start them first, so that no job is left
+    # alone with a long run at the end
+    main_tasks = tasks_for(main_runs, sorted(preset.porosities, reverse=True), preset.realizations)
+    run_sweep(config, main_tasks, jobs=jobs)
 
     # 2. analysis -----------------------------------------------------------------------------
     from porenet.analysis import DEFAULT_DELTA
