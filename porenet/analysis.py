@@ -49,6 +49,7 @@ __all__ = [
     "PAPER_FIT_A",
     "PAPER_FIT_B",
     "PeakUncertainty",
+    "RangeFlatness",
     "THRESHOLD_RTOL",
     "angle_bin_edges",
     "angle_histogram",
@@ -63,6 +64,7 @@ __all__ = [
     "peak_uncertainty",
     "porosity",
     "porosity_area_fraction",
+    "range_flatness",
     "touching_pairs",
 ]
 
@@ -520,6 +522,79 @@ def peak_uncertainty(
     with np.errstate(invalid="ignore", divide="ignore"):
         rms = np.where(hits > 0, np.sqrt(sq / np.maximum(hits, 1)), np.nan)
     return PeakUncertainty(ref.angles, rms, hits / n_boot, int(n_boot), float(match_window))
+
+
+@dataclass(frozen=True)
+class RangeFlatness:
+    """How uniform N(α) is over the bins whose centres lie in [lo, hi] (degrees).
+
+    ``fraction`` is the mean fraction of a realization's pairs in those bins (± ``fraction_se``)
+    and ``uniform_fraction`` the same for α uniform on [0°, 180°). ``spread`` is the standard
+    deviation over the range's bins of the mean counts, relative to their mean;
+    ``noise`` is the root-mean-square standard error of those bins relative to the same mean,
+    the spread that scatter between realizations alone would give a flat profile.
+    ``chi2_reduced`` (``dof`` = bins − 1) and ``p_value`` test the hypothesis that the mean
+    counts are equal over the range, each bin weighted by its standard error; NaN with one
+    realization. ``max_over_min`` is the ratio of the largest to the smallest bin mean.
+    """
+
+    lo: float
+    hi: float
+    bins: int
+    fraction: float
+    fraction_se: float
+    uniform_fraction: float
+    spread: float
+    noise: float
+    max_over_min: float
+    chi2_reduced: float
+    dof: int
+    p_value: float
+
+
+def range_flatness(stats: HistogramStats, lo: float, hi: float) -> RangeFlatness:
+    """Test whether the averaged histogram is flat over [lo, hi] degrees (see
+    :class:`RangeFlatness`); the paper describes N(α) at φ = 0.80 as flat from 50° to 130°."""
+    from scipy.stats import chi2 as chi2_dist
+
+    require_range("lo", float(lo), 0.0, 180.0, unit="deg")
+    require_range("hi", float(hi), float(lo), 180.0, unit="deg")
+    inside = (stats.centres >= lo) & (stats.centres <= hi)
+    k = int(inside.sum())
+    require(k >= 2, f"range [{lo:g}, {hi:g}] deg holds {k} bin centre(s); at least 2 needed")
+    m = stats.mean[inside]
+    se = stats.std_error[inside]
+    level = float(m.mean())
+    totals = stats.total_pairs
+    frac_r = stats.counts_per_realization[:, inside].sum(axis=1)[totals > 0] / totals[totals > 0]
+    frac, frac_se = _mean_and_se(frac_r[:, None])
+    width = float(np.sum(stats.widths[inside]))
+    nan = float("nan")
+    if level <= 0.0:
+        return RangeFlatness(
+            float(lo), float(hi), k, 0.0, nan, width / 180.0, nan, nan, nan, nan, k - 1, nan
+        )
+    if np.all(np.isfinite(se)) and np.all(se > 0.0):
+        w = 1.0 / se**2
+        mw = float(np.sum(w * m) / np.sum(w))
+        chi2 = float(np.sum(w * (m - mw) ** 2))
+        chi2_red, p = chi2 / (k - 1), float(chi2_dist.sf(chi2, k - 1))
+    else:
+        chi2_red = p = nan
+    return RangeFlatness(
+        lo=float(lo),
+        hi=float(hi),
+        bins=k,
+        fraction=float(frac[0]),
+        fraction_se=float(frac_se[0]),
+        uniform_fraction=width / 180.0,
+        spread=float(m.std(ddof=1) / level),
+        noise=float(np.sqrt(np.mean(se**2)) / level),
+        max_over_min=float(m.max() / m.min()) if m.min() > 0 else float("inf"),
+        chi2_reduced=chi2_red,
+        dof=k - 1,
+        p_value=p,
+    )
 
 
 # --------------------------------------------------------------------------------------------

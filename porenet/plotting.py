@@ -14,6 +14,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection, LineCollection
 from matplotlib.colors import LogNorm
@@ -227,6 +228,7 @@ def plot_histograms(
     stats_by_porosity: Mapping[float, HistogramStats],
     paper_peaks: Mapping[float, Sequence[float]] | None = None,
     *,
+    interior: Mapping[float, HistogramStats] | None = None,
     density: bool = False,
     show_peaks: bool = True,
     peak_kwargs: Mapping[str, object] | None = None,
@@ -239,60 +241,93 @@ def plot_histograms(
     by :func:`~porenet.analysis.histogram_peaks` (options ``peak_kwargs``, unfolded so that both
     α and 180° − α are marked) are drawn as red dotted lines; ``paper_peaks`` maps φ to the
     angles the paper reports (e.g. ``{0.57: [25, 90, 155], 0.71: [60, 120]}``), drawn as grey
-    dashed lines.
+    dashed lines. ``interior`` (same porosities) adds a second set of panels below, for the
+    pairs away from the inlet and outlet lines.
     """
     require(len(stats_by_porosity) >= 1, "plot_histograms needs at least one porosity")
     phis = sorted(stats_by_porosity)
+    if interior is not None:
+        require(
+            sorted(interior) == phis,
+            f"interior histograms are for porosities {sorted(interior)}; expected {phis}",
+        )
+    sets = [(stats_by_porosity, "")] + (
+        [(interior, "pairs > 2d from the lines")] if interior is not None else []
+    )
     n = len(phis)
-    fig = _new_figure(4.2 * min(n, 3), 3.2 * ((n + 2) // 3))
-    axes = fig.subplots((n + 2) // 3, min(n, 3), squeeze=False).ravel()
-    for ax in axes[n:]:
-        ax.set_visible(False)
+    cols, rows = min(n, 3), (n + 2) // 3
+    fig = _new_figure(4.2 * cols, 3.2 * rows * len(sets))
+    axes = fig.subplots(rows * len(sets), cols, squeeze=False)
+    letters = iter("abcdefghijklmnopqrstuvwxyz")
+    for s_i, (stats, note) in enumerate(sets):
+        block = axes[s_i * rows : (s_i + 1) * rows].ravel()
+        for ax in block[n:]:
+            ax.set_visible(False)
+        for ax, phi in zip(block, phis, strict=False):
+            title = f"({next(letters)}) φ = {phi:.2f}, R = {stats[phi].n_realizations}"
+            _histogram_panel(
+                ax,
+                stats[phi],
+                title + (f"\n{note}" if note else ""),
+                (paper_peaks or {}).get(phi),
+                density=density,
+                show_peaks=show_peaks,
+                peak_kwargs=peak_kwargs,
+            )
+    return save_figure_atomic(fig, path, dpi)
+
+
+def _histogram_panel(
+    ax: Axes,
+    st: HistogramStats,
+    title: str,
+    paper_peaks: Sequence[float] | None,
+    *,
+    density: bool,
+    show_peaks: bool,
+    peak_kwargs: Mapping[str, object] | None,
+) -> None:
     pk = dict(peak_kwargs or {})
     pk.setdefault("fold", False)
-    for ax, phi, letter in zip(axes, phis, "abcdefghijklmnopqrstuvwxyz", strict=False):
-        st = stats_by_porosity[phi]
-        mean = st.density_mean if density else st.mean
-        err = st.density_std_error if density else st.std_error
-        err = np.where(np.isfinite(err), err, 0.0)
-        centres, widths = st.centres, np.diff(st.edges)
-        if st.edges[0] < 0.0 and abs(st.edges[-1] - st.edges[0] - 180.0) < 1e-9:
-            # the bin centred on 0° wraps across 0° ≡ 180°: draw it at both ends
-            centres = np.append(centres, centres[0] + 180.0)
-            widths = np.append(widths, widths[0])
-            mean = np.append(mean, mean[0])
-            err = np.append(err, err[0])
-        ax.bar(
-            centres,
-            mean,
-            width=widths * 0.9,
-            color="#7aa6c2",
-            edgecolor="#2b5d7d",
-            linewidth=0.5,
-            yerr=err,
-            error_kw={"elinewidth": 0.8, "capsize": 1.5, "ecolor": "k"},
-        )
-        if show_peaks:
-            try:
-                peaks = histogram_peaks(st, density=density, **pk)  # type: ignore[arg-type]
-            except InputError:
-                peaks = None
-            if peaks is not None:
-                for i, a in enumerate(peaks.angles):
-                    ax.axvline(
-                        a, color="tab:red", ls=":", lw=1.2, label="our peaks" if i == 0 else None
-                    )
-        if paper_peaks and phi in paper_peaks:
-            for i, a in enumerate(paper_peaks[phi]):
-                ax.axvline(a, color="0.4", ls="--", lw=1.0, label="paper" if i == 0 else None)
-        ax.set_xlim(0, 180)
-        ax.set_xticks(np.arange(0, 181, 30))
-        ax.set_xlabel("α (degrees)")
-        ax.set_ylabel("p(α) (1/degree)" if density else "N(α) per realization")
-        ax.set_title(f"({letter}) φ = {phi:.2f}, R = {st.n_realizations}")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="upper right")
-    return save_figure_atomic(fig, path, dpi)
+    mean = st.density_mean if density else st.mean
+    err = st.density_std_error if density else st.std_error
+    err = np.where(np.isfinite(err), err, 0.0)
+    centres, widths = st.centres, np.diff(st.edges)
+    if st.edges[0] < 0.0 and abs(st.edges[-1] - st.edges[0] - 180.0) < 1e-9:
+        # the bin centred on 0° wraps across 0° ≡ 180°: draw it at both ends
+        centres = np.append(centres, centres[0] + 180.0)
+        widths = np.append(widths, widths[0])
+        mean = np.append(mean, mean[0])
+        err = np.append(err, err[0])
+    ax.bar(
+        centres,
+        mean,
+        width=widths * 0.9,
+        color="#7aa6c2",
+        edgecolor="#2b5d7d",
+        linewidth=0.5,
+        yerr=err,
+        error_kw={"elinewidth": 0.8, "capsize": 1.5, "ecolor": "k"},
+    )
+    if show_peaks:
+        try:
+            peaks = histogram_peaks(st, density=density, **pk)  # type: ignore[arg-type]
+        except InputError:
+            peaks = None
+        if peaks is not None:
+            for i, a in enumerate(peaks.angles):
+                ax.axvline(
+                    a, color="tab:red", ls=":", lw=1.2, label="our peaks" if i == 0 else None
+                )
+    for i, a in enumerate(paper_peaks or ()):
+        ax.axvline(a, color="0.4", ls="--", lw=1.0, label="paper" if i == 0 else None)
+    ax.set_xlim(0, 180)
+    ax.set_xticks(np.arange(0, 181, 30))
+    ax.set_xlabel("α (degrees)")
+    ax.set_ylabel("p(α) (1/degree)" if density else "N(α) per realization")
+    ax.set_title(title, fontsize=9)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper right")
 
 
 # --------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from porenet.analysis import (
     pair_angles,
     peak_uncertainty,
     porosity,
+    range_flatness,
     touching_pairs,
 )
 from porenet.errors import InputError
@@ -351,3 +352,42 @@ def test_fit_errors():
         fit_inverse_log([0.5, 0.6], [1.0, 2.0], [0.1, 0.0])
     two = fit_inverse_log([0.5, 0.6], [1.0, 2.0])
     assert math.isnan(two.a_err)  # no degrees of freedom for a scaled covariance
+
+
+# --------------------------------------------------------------------------------------------
+# flatness of N(α) over a range (the paper's φ = 0.80 statement)
+
+
+def test_range_flatness_of_uniform_angles_is_consistent_with_noise():
+    rng = np.random.default_rng(3)
+    stats = mean_histogram([rng.uniform(0.0, 180.0, 4000) for _ in range(5)], bins=36)
+    fl = range_flatness(stats, 50.0, 130.0)
+    assert fl.bins == 17  # centres 50, 55, ..., 130
+    assert fl.uniform_fraction == pytest.approx(85.0 / 180.0)
+    assert fl.fraction == pytest.approx(fl.uniform_fraction, abs=4 * fl.fraction_se + 1e-3)
+    assert fl.p_value > 1e-3
+    assert 0.3 < fl.spread / fl.noise < 3.0
+
+
+def test_range_flatness_detects_a_peak_inside_the_range():
+    rng = np.random.default_rng(4)
+    arrays = [np.mod(rng.normal(90.0, 15.0, 4000), 180.0) for _ in range(5)]
+    fl = range_flatness(mean_histogram(arrays, bins=36), 50.0, 130.0)
+    assert fl.p_value < 1e-6
+    assert fl.spread > 5 * fl.noise
+    assert fl.max_over_min > 3.0
+    assert fl.fraction > 2 * fl.uniform_fraction
+
+
+def test_range_flatness_with_one_realization_has_no_test():
+    stats = mean_histogram([np.linspace(0.0, 179.0, 360)], bins=36)
+    fl = range_flatness(stats, 50.0, 130.0)
+    assert np.isnan(fl.p_value) and np.isnan(fl.noise)
+    assert fl.spread == pytest.approx(0.0, abs=0.2)
+
+
+@pytest.mark.parametrize("lo, hi", [(-1.0, 90.0), (100.0, 90.0), (50.0, 181.0), (51.0, 54.0)])
+def test_range_flatness_refuses_bad_ranges(lo, hi):
+    stats = mean_histogram([np.linspace(0.0, 179.0, 360)] * 2, bins=36)
+    with pytest.raises(InputError):
+        range_flatness(stats, lo, hi)

@@ -69,6 +69,12 @@ def test_plot_histograms(tmp_path):
     assert_png(out, tmp_path)
     out2 = plot_histograms(tmp_path / "h.png", {0.7: stats[0.71]}, density=True)
     assert_png(out2, tmp_path)  # overwrite in place
+    (tmp_path / "two").mkdir()
+    out3 = plot_histograms(tmp_path / "two" / "h.png", stats, interior=stats)  # two sets
+    assert_png(out3, tmp_path / "two")
+    with pytest.raises(InputError, match="interior histograms"):
+        plot_histograms(tmp_path / "two" / "h3.png", stats, interior={0.57: stats[0.57]})
+    assert_png(out3, tmp_path / "two")
 
 
 def test_plot_kappa_vs_porosity(tmp_path):

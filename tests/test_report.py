@@ -85,6 +85,18 @@ def test_tiny_report_end_to_end(tmp_path):
     span = numbers["run_makespan"]
     assert span["runs"] == 3 * 2 + 8 and 0.0 < span["makespan_s"] < 600.0
     assert f"Computing its {span['runs']} runs" in text and "min wall time" in text
+    # the comparison table: one row per statement of the paper, every row with a verdict
+    quantities = [c["quantity"] for c in numbers["comparison"]]
+    for q in ("most frequent angle, φ = 0.57", "preferred angle, φ = 0.71", "fit a", "fit b"):
+        assert q in quantities
+    assert sum(q.startswith("steps to the steady state") for q in quantities) == 3
+    assert sum(q.startswith("flatness of N(α) over 50°–130°") for q in quantities) == 2
+    assert all(c["verdict"] for c in numbers["comparison"])
+    assert "| quantity | ours | paper | verdict |" in text
+    assert set(numbers["flatness"]) == {"0.8"}
+    # every run folder's commit is listed (the runs may predate the page's commit)
+    assert sum(numbers["run_commits"].values()) == span["runs"]
+    assert "commits of the runs" in text
 
 
 @pytest.mark.mpi

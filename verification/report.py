@@ -29,6 +29,8 @@ from porenet.analysis import (
     histogram_peaks,
     mean_histogram,
     pair_angles,
+    peak_uncertainty,
+    range_flatness,
     relative_drift,
     touching_pairs,
 )
@@ -48,6 +50,13 @@ PAPER = {
         0.80: "no evident preferential direction: flat between 50° and 130°",
     },
     "steps": {0.57: 11000, 0.71: 30000, 0.80: 140000},
+    #: the angles (degrees) the paper names, drawn on the histograms
+    "peak_angles": {0.57: [25.0, 90.0, 155.0], 0.71: [60.0, 120.0]},
+    #: "aligning themselves in angles between 50° and 130°, with approximately the same
+    #: probability" (φ = 0.80)
+    "flat_range": {0.80: (50.0, 130.0)},
+    #: chevron angles of the experiments the paper cites (its Fig. 2 caption)
+    "chevron_range": (30.0, 90.0),
     "a": PAPER_FIT_A,
     "b": PAPER_FIT_B,
 }
@@ -214,6 +223,14 @@ def _sens_row(label: str, folders: list[Path], d: float, lx: float) -> list:
     ]
 
 
+def _mean_steady_steps(folders: list[Path]) -> float | None:
+    """Mean steps of the runs, or None unless every one of them became steady."""
+    sums = [_summary(f) for f in folders]
+    if not sums or any(s["status"] != "steady" for s in sums):
+        return None
+    return float(np.mean([s["steps"] for s in sums]))
+
+
 def _kappa_drift(folder: Path) -> float:
     """Relative change of κ_macro/κ0 over the last quarter of a run's steps (timeseries.csv)."""
     data = np.genfromtxt(folder / "timeseries.csv", delimiter=",", names=True)
@@ -239,6 +256,144 @@ def _line_crowding(config: SimulationConfig, folders: list[Path]) -> dict:
         "near_outlet_fraction": float(np.mean(bottom)),
         "near_line_fraction_initial": start[0],
     }
+
+
+def run_commits(runs: Path) -> dict[str, int]:
+    """How many run folders under ``runs`` were computed at each commit (their provenance)."""
+    counts: dict[str, int] = {}
+    for f in sorted(Path(runs).glob("**/provenance.json")):
+        commit = str(json.loads(f.read_text()).get("commit", "unknown"))
+        counts[commit] = counts.get(commit, 0) + 1
+    return counts
+
+
+def _angle_with_error(angle: float, err: float) -> str:
+    return f"{angle:.0f}° ± {err:.0f}°" if np.isfinite(err) else f"{angle:.0f}°"
+
+
+def _peak_near(pk, err, target: float, window: float = 15.0) -> tuple[float, float] | None:
+    """The folded peak nearest ``target`` (and its bootstrap error) if within ``window``."""
+    if not len(pk.angles):
+        return None
+    i = int(np.argmin(np.abs(np.asarray(pk.angles) - target)))
+    a = float(pk.angles[i])
+    return (a, float(err[i])) if abs(a - target) <= window else None
+
+
+def comparison_rows(
+    peaks: dict,
+    peak_err: dict,
+    interior_peaks: dict,
+    interior_peak_err: dict,
+    flatness: dict,
+    fit,
+    kstats: dict,
+) -> list[dict]:
+    """The comparison with the paper, one row per statement of its text: quantity, ours,
+    paper, verdict (and the numbers behind them). Peak errors are bootstrap spreads over the
+    realizations (:func:`porenet.analysis.peak_uncertainty`); "agrees" for an angle means
+    within 10° of the paper's."""
+    rows: list[dict] = []
+
+    def add(quantity: str, ours: str, paper: str, verdict: str, **values) -> None:
+        rows.append({"quantity": quantity, "ours": ours, "paper": paper, "verdict": verdict,
+                     **values})  # fmt: skip
+
+    def angle_row(quantity, pk, err, target, paper, main_only):
+        if main_only:
+            hit = (float(pk.angles[0]), float(err[0])) if len(pk.angles) else None
+        else:
+            hit = _peak_near(pk, err, target)
+        others = ", ".join(f"{a:.0f}°" for a in pk.angles) or "none"
+        if hit is None:
+            add(quantity, f"no peak near {target:.0f}° (peaks: {others})", paper, "differs")
+            return
+        verdict = "agrees" if abs(hit[0] - target) <= 10.0 else "differs"
+        add(quantity, _angle_with_error(*hit), paper, verdict, angle=hit[0], error=hit[1])
+
+    if 0.57 in peaks:
+        angle_row("most frequent angle, φ = 0.57", peaks[0.57], peak_err[0.57], 90.0,
+                  "≈ 90°", True)  # fmt: skip
+        angle_row("secondary angle, φ = 0.57", peaks[0.57], peak_err[0.57], 25.0,
+                  "≈ 25° (and 155°)", False)  # fmt: skip
+    if 0.71 in peaks:
+        angle_row("preferred angle, φ = 0.71", peaks[0.71], peak_err[0.71], 60.0,
+                  "≈ 60° (and 120°)", True)  # fmt: skip
+        lo, hi = PAPER["chevron_range"]
+        pk, err = interior_peaks[0.71], interior_peak_err[0.71]
+        if len(pk.angles):
+            a = float(pk.angles[0])
+            add(
+                "chevron angle (main peak away from the lines, φ = 0.71)",
+                _angle_with_error(a, float(err[0])),
+                f"experiments (paper's Ref. Adrian 2003): {lo:.0f}°–{hi:.0f}°",
+                "inside the range" if lo <= a <= hi else "outside the range",
+                angle=a,
+                error=float(err[0]),
+            )
+    for phi, which in flatness.items():
+        for key, label in (("all", "all pairs"), ("interior", "pairs away from the lines")):
+            f = which[key]
+            if not np.isfinite(f.p_value):
+                ours = "no test (no pairs in the range, or one realization)"
+                verdict = "—"
+            else:
+                ours = (
+                    f"bins scatter by {100 * f.spread:.0f} % about their mean (realization "
+                    f"scatter alone: {100 * f.noise:.0f} %), largest/smallest "
+                    f"{f.max_over_min:.2f}, χ²/dof = {f.chi2_reduced:.2f} (p = {f.p_value:.2g}); "
+                    f"{100 * f.fraction:.0f} % of the pairs (uniform: "
+                    f"{100 * f.uniform_fraction:.0f} %)"
+                )
+                verdict = "flat within the scatter" if f.p_value >= 0.01 else "not flat (p < 0.01)"
+            add(
+                f"flatness of N(α) over {f.lo:.0f}°–{f.hi:.0f}°, φ = {phi:.2f}, {label}",
+                ours,
+                "approximately the same probability",
+                verdict,
+                **asdict(f),
+            )
+    for name, ours, err, paper in (
+        ("fit a", fit.a, fit.a_err, PAPER["a"]),
+        ("fit b", fit.b, fit.b_err, PAPER["b"]),
+        (
+            "φ where κ diverges, exp(−a/b)",
+            fit.phi_divergence,
+            fit.phi_divergence_err,
+            float(np.exp(-PAPER["a"] / PAPER["b"])),
+        ),
+    ):
+        z = (ours - paper) / err if err > 0 else float("inf")
+        add(
+            name,
+            f"{ours:.3g} ± {err:.2g}",
+            f"{paper:.3g}",
+            "agrees within 2 s.e." if abs(z) <= 2 else f"differs by {abs(z):.0f} s.e.",
+            value=float(ours),
+            error=float(err),
+            paper_value=float(paper),
+        )
+    for phi, paper_steps in PAPER["steps"].items():
+        if phi not in kstats:
+            continue
+        v = kstats[phi]
+        if v["steady"]:
+            mean = v["steady_steps_mean"]
+            ours = f"{mean:.0f}" + (
+                f" ± {v['steady_steps_se']:.0f}" if np.isfinite(v["steady_steps_se"]) else ""
+            )
+            verdict = f"{mean / paper_steps:.2f} × the paper's"
+        else:
+            mean, ours, verdict = float("nan"), "no run steady", "—"
+        add(
+            f"steps to the steady state, φ = {phi:.2f}",
+            f"{ours} ({v['steady']}/{v['runs']} runs steady)",
+            f"{paper_steps}",
+            verdict,
+            value=mean,
+            paper_value=paper_steps,
+        )
+    return rows
 
 
 def _resume_to(args: tuple[Path, int]) -> str:
@@ -314,7 +469,8 @@ def build_report(
     # 2. analysis -----------------------------------------------------------------------------
     from porenet.analysis import DEFAULT_DELTA
 
-    hist, peaks, interior_peaks = {}, {}, {}
+    hist, peaks, interior_peaks, hist_in = {}, {}, {}, {}
+    peak_err, interior_peak_err, flatness = {}, {}, {}
     lx_of = {}
     for phi in preset.porosities:
         lx_of[phi] = config.with_overrides({"network.porosity": phi}).box[0]
@@ -323,10 +479,17 @@ def build_report(
         hist[phi] = mean_histogram(_angles_for(folders, d, lx_of[phi], DEFAULT_DELTA), bins=36)
         peaks[phi] = histogram_peaks(hist[phi], fold=True)
         ly = config.with_overrides({"network.porosity": phi}).box[1]
-        hist_in = mean_histogram(
+        hist_in[phi] = mean_histogram(
             _angles_for(folders, d, lx_of[phi], DEFAULT_DELTA, interior_ly=ly), bins=36
         )
-        interior_peaks[phi] = histogram_peaks(hist_in, fold=True)
+        interior_peaks[phi] = histogram_peaks(hist_in[phi], fold=True)
+        peak_err[phi] = peak_uncertainty(hist[phi], fold=True).rms
+        interior_peak_err[phi] = peak_uncertainty(hist_in[phi], fold=True).rms
+        if phi in PAPER["flat_range"]:
+            flatness[phi] = {
+                "all": range_flatness(hist[phi], *PAPER["flat_range"][phi]),
+                "interior": range_flatness(hist_in[phi], *PAPER["flat_range"][phi]),
+            }
     kstats = _porosity_stats(config, main_runs, preset.porosities, seeds)
     phis = np.array(preset.porosities)
     kmean = np.array([kstats[p]["kappa_ratio_mean"] for p in preset.porosities])
@@ -358,7 +521,7 @@ def build_report(
                 folder, docs / f"anim_{phi:.2f}.gif", fps=8, every=max(1, -(-n_snaps // 60))
             )
             anim_gifs[phi] = gif.name
-    plot_histograms(docs / "grud.png", hist)
+    plot_histograms(docs / "grud.png", hist, PAPER["peak_angles"], interior=hist_in)
     plot_kappa_vs_porosity(docs / "kappa_p.png", phis, kmean, kse, fit)
     table = curve.table_arrays() if hasattr(curve, "table_arrays") else None
     w = np.array([r["w_over_d"] for r in curve.table])
@@ -390,11 +553,15 @@ def build_report(
         else:
             sources = [run_folder(main_runs, phi, s) for s in sens_seeds]
             extend_runs(sources, [run_folder(folder, phi, s) for s in sens_seeds], extend_to, jobs)
-        return _sens_row(label, [run_folder(folder, phi, s) for s in sens_seeds], d, lx_of[phi])
+        folders = [run_folder(folder, phi, s) for s in sens_seeds]
+        sens_steps.setdefault(phi, {})[label] = _mean_steady_steps(folders)
+        return _sens_row(label, folders, d, lx_of[phi])
 
     sens_by_phi: dict[float, list] = {}
+    sens_steps: dict[float, dict] = {}  # mean steps to steady per case (None: not all steady)
     for phi in preset.sensitivity_porosities:
         base_folders = [run_folder(main_runs, phi, s) for s in sens_seeds]
+        sens_steps[phi] = {"reference": _mean_steady_steps(base_folders)}
         rows = [_sens_row("reference", base_folders, d, lx_of[phi])]
         rows.append(
             sens_case(
@@ -447,8 +614,19 @@ def build_report(
     wall = time.perf_counter() - t_start
     run_wall = sum(v["wall_time_s"] for v in kstats.values())
     makespan = run_makespan(runs)
+    comparison = comparison_rows(
+        peaks, peak_err, interior_peaks, interior_peak_err, flatness, fit, kstats
+    )
     numbers = {
         "preset": asdict(replace(preset, overrides=dict(preset.overrides))),
+        "comparison": comparison,
+        "peak_errors": {str(p): [float(e) for e in v] for p, v in peak_err.items()},
+        "interior_peak_errors": {
+            str(p): [float(e) for e in v] for p, v in interior_peak_err.items()
+        },
+        "flatness": {str(p): {k: asdict(f) for k, f in v.items()} for p, v in flatness.items()},
+        "run_commits": run_commits(runs),
+        "sensitivity_steps": {str(p): v for p, v in sens_steps.items()},
         "config": config.to_dict(),
         "peaks": {str(p): [float(a) for a in peaks[p].angles] for p in peaks},
         "interior_peaks": {str(p): [float(a) for a in v.angles] for p, v in interior_peaks.items()},
@@ -492,6 +670,9 @@ def build_report(
                 makespan=makespan,
                 jobs=jobs,
                 prov=numbers["provenance"],
+                comparison=comparison,
+                run_commits=numbers["run_commits"],
+                sens_steps=sens_steps,
             )
         ),
     )
@@ -520,6 +701,9 @@ class ReportData:
     makespan: dict
     jobs: int
     prov: dict
+    comparison: list
+    run_commits: dict
+    sens_steps: dict
 
 
 def _markdown(r: ReportData) -> str:
@@ -750,7 +934,16 @@ def _markdown(r: ReportData) -> str:
     lines += [
         "## Comparison with the paper",
         "",
-        _discussion(preset, peaks, fit, kstats, sens_rows),
+        "Every statement the paper makes in numbers, beside ours (angle errors: bootstrap "
+        "spread of the peak over the realizations; a, b: standard errors of the weighted fit; "
+        "steps: mean ± s.e. over the steady runs):",
+        "",
+        _md_table(
+            ["quantity", "ours", "paper", "verdict"],
+            [[c["quantity"], c["ours"], c["paper"], c["verdict"]] for c in r.comparison],
+        ),
+        "",
+        _discussion(preset, peaks, fit, kstats, sens_rows, r.comparison, r.sens_steps),
         "",
     ]
     lines += [
@@ -759,7 +952,11 @@ def _markdown(r: ReportData) -> str:
         _md_table(
             ["item", "value"],
             [
-                ["commit", prov["commit"]],
+                ["commit (analysis and this page)", prov["commit"]],
+                [
+                    "commits of the runs (run folders)",
+                    ", ".join(f"{c[:12]} ({n})" for c, n in r.run_commits.items()) or "—",
+                ],
                 *[[k, v] for k, v in prov["versions"].items()],
                 ["curve provisional", curve.provisional],
                 ["seeds", f"1 … {preset.realizations} per porosity"],
@@ -859,8 +1056,9 @@ def _step_cap_effect(sens_rows: list) -> str | None:
     )
 
 
-def _discussion(preset, peaks, fit, kstats, sens_rows) -> str:
+def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -> str:
     parts = []
+    by_q = {c["quantity"]: c for c in comparison}
     if preset.grains < 40 or preset.realizations < 5:
         parts.append(
             f"This preset is smaller than the paper's ({preset.grains}×{preset.grains} "
@@ -915,10 +1113,86 @@ def _discussion(preset, peaks, fit, kstats, sens_rows) -> str:
     effect = _step_cap_effect(sens_rows)
     if effect:
         parts.append(effect)
-    parts.append(
-        f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g}, b = {fit.b:.3g} ± {fit.b_err:.2g} "
-        f"against the paper's a = {PAPER['a']}, b = {PAPER['b']}; the porosity where "
-        f"our fit diverges is {fit.phi_divergence:.3g} (paper's: "
-        f"{np.exp(-PAPER['a'] / PAPER['b']):.3g})."
-    )
+    parts.append(_fit_discussion(fit))
+    steps = _steps_discussion(kstats, sens_steps)
+    if steps:
+        parts.append(steps)
+    shape = [
+        f"{c['quantity']}: {c['verdict']}"
+        for q, c in by_q.items()
+        if q.startswith("flatness") or q.startswith("chevron")
+    ]
+    if shape:
+        parts.append(
+            "Shape of the histograms: "
+            + "; ".join(shape)
+            + ". The flatness test weighs each bin by its standard error over the "
+            "realizations: p ≥ 0.01 means the bins are as level as the scatter between "
+            "realizations allows one to tell."
+        )
     return "\n\n".join(parts)
+
+
+def _fit_discussion(fit) -> str:
+    """a, b and the divergence porosity against the paper's, with what a κ0 factor explains."""
+    ca, cb = PAPER["a"] / fit.a, PAPER["b"] / fit.b
+    phi_paper = float(np.exp(-PAPER["a"] / PAPER["b"]))
+    text = (
+        f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g} and b = {fit.b:.3g} ± {fit.b_err:.2g} against "
+        f"the paper's {PAPER['a']} and {PAPER['b']}. A different normalisation κ0 (the "
+        "permeability of the empty cell, which sets every conductance's scale) multiplies a and "
+        "b by one common factor and leaves the divergence porosity exp(−a/b) unchanged; the "
+        f"paper's a and b are {ca:.2f} and {cb:.2f} times ours. The divergence porosity, free "
+        f"of that factor, is {fit.phi_divergence:.3g} ± {fit.phi_divergence_err:.2g} against "
+        f"the paper's {phi_paper:.3g}"
+    )
+    z = abs(fit.phi_divergence - phi_paper) / fit.phi_divergence_err
+    return (
+        text
+        + (", within 2 s.e." if z <= 2 else f", {z:.0f} s.e. apart.")
+        + (
+            " The two factors differ, so the shape of κ(φ) differs beyond a normalisation."
+            if abs(ca / cb - 1.0) > 0.1
+            else " The two factors agree within 10 %: up to the normalisation our κ(φ) has the "
+            "paper's shape."
+        )
+    )
+
+
+def _steps_discussion(kstats: dict, sens_steps: dict) -> str | None:
+    """Steps to steady against the paper's, and how step counts scale with Δt."""
+    ratios = {
+        p: kstats[p]["steady_steps_mean"] / n
+        for p, n in PAPER["steps"].items()
+        if p in kstats and kstats[p]["steady"]
+    }
+    if not ratios:
+        return None
+    text = (
+        "Steps to the steady state: ours are "
+        + ", ".join(f"{r:.2f}× the paper's at φ = {p:.2f}" for p, r in ratios.items())
+        + ". A step count is not a property of the model alone: it scales with the time step "
+        "and with the steady-state tolerance, and the paper gives neither (its Δt is "
+        "'sufficiently small' for the pattern to be invariant, and a run stops 'when the "
+        "geometry of the aggregate remains unchanged')."
+    )
+    dt = {
+        p: v["dt_halved"] / v["reference"]
+        for p, v in sens_steps.items()
+        if v.get("reference") and v.get("dt_halved")
+    }
+    if dt:
+        text += (
+            " Halving our step bound multiplies the steps to steady by "
+            + ", ".join(f"{r:.2f} at φ = {p:.2f}" for p, r in dt.items())
+            + "."
+        )
+    lo, hi = min(ratios), max(ratios)
+    if lo != hi:
+        ours = kstats[hi]["steady_steps_mean"] / kstats[lo]["steady_steps_mean"]
+        paper = PAPER["steps"][hi] / PAPER["steps"][lo]
+        text += (
+            f" The trend is the comparable part: from φ = {lo:.2f} to {hi:.2f} our step "
+            f"count grows {ours:.1f}-fold, the paper's {paper:.1f}-fold."
+        )
+    return text
