@@ -308,10 +308,16 @@ def inverse_diagonal(lp, lx, dinv):  # pragma: no cover - compiled
 def cholesky_solve(lp, li, lx, dinv, perm, b, x, y):  # pragma: no cover - compiled
     """x = A⁻¹ b with P A Pᵀ = L Lᵀ (``dinv`` from :func:`inverse_diagonal`; ``y`` n
     workspace; ``x`` may not alias ``b``). The backward sweep's dot products use four partial
-    sums (a fixed order: the result is deterministic)."""
+    sums (a fixed order: the result is deterministic).
+
+    ``b`` and ``x`` may be shorter than the factor (nb < n): then x = R A⁻¹ Rᵀ b with R the
+    restriction to the first nb unknowns (b padded with zeros), which is still SPD; used when
+    pores were removed since the factorisation."""
     n = lp.shape[0] - 1
+    nb = b.shape[0]
     for k in range(n):
-        y[k] = b[perm[k]]
+        i = perm[k]
+        y[k] = b[i] if i < nb else 0.0
     for j in range(n):  # L y = P b
         yj = y[j] * dinv[j]
         y[j] = yj
@@ -335,7 +341,9 @@ def cholesky_solve(lp, li, lx, dinv, perm, b, x, y):  # pragma: no cover - compi
             p += 1
         y[j] = (y[j] - ((s0 + s1) + (s2 + s3))) * dinv[j]
     for k in range(n):
-        x[perm[k]] = y[k]
+        i = perm[k]
+        if i < nb:
+            x[i] = y[k]
 
 
 @njit(cache=True)
@@ -364,13 +372,30 @@ def _dot(a, b):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _precondition(lp, li, lx, dinv, perm, diag, r, z, y):  # pragma: no cover - compiled
+    """z = M⁻¹ r for the (possibly differently sized) factor; see :func:`pcg`."""
+    n = r.shape[0]
+    nf = lp.shape[0] - 1
+    if nf >= n:
+        cholesky_solve(lp, li, lx, dinv, perm, r, z, y)
+        return
+    # pores appended since the factorisation: the factor on the first nf, Jacobi on the rest
+    cholesky_solve(lp, li, lx, dinv, perm, r[:nf], z[:nf], y)
+    for i in range(nf, n):
+        z[i] = r[i] / diag[i]
+
+
+@njit(cache=True)
 def pcg(
     ia, ib, gi, m, diag, b, x, atol, max_it, lp, li, lx, dinv, perm, r, z, pvec, q, y
 ):  # pragma: no cover - compiled
     """Preconditioned CG on L x = b (L in throat form) from the guess in ``x`` (in place).
 
     Preconditioner: the Cholesky factor (lp, li, lx, dinv, perm) of some SPD matrix (exact for
-    L itself, or lagged). Stops when the recursively updated residual ‖r‖₂ ≤ ``atol`` (also
+    L itself, or lagged), of any size nf: when the system has n ≠ nf unknowns (pores added or
+    removed at the lines since the factorisation, ids kept), it is applied to the first
+    min(n, nf) unknowns (see :func:`cholesky_solve`) and unknowns nf … n − 1 are scaled by
+    1/diag — a block-diagonal SPD preconditioner. Stops when the recursively updated residual ‖r‖₂ ≤ ``atol`` (also
     checked before the first iteration) or after ``max_it`` iterations. Workspace r, z,
     pvec, q, y (n). Returns (iterations, ‖r‖₂, status): status 1 converged, 0 iteration cap,
     −1 breakdown (pᵀLp ≤ 0 or a non-finite value: not SPD).
@@ -381,7 +406,7 @@ def pcg(
         return 0, rnorm, 1
     if not np.isfinite(rnorm):
         return 0, rnorm, -1
-    cholesky_solve(lp, li, lx, dinv, perm, r, z, y)
+    _precondition(lp, li, lx, dinv, perm, diag, r, z, y)
     for i in range(n):
         pvec[i] = z[i]
     rz = _dot(r, z)
@@ -398,7 +423,7 @@ def pcg(
             return it, rnorm, 1
         if not np.isfinite(rnorm):
             return it, rnorm, -1
-        cholesky_solve(lp, li, lx, dinv, perm, r, z, y)
+        _precondition(lp, li, lx, dinv, perm, diag, r, z, y)
         rz_new = _dot(r, z)
         beta = rz_new / rz
         rz = rz_new

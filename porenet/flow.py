@@ -311,35 +311,16 @@ class _LaggedCholeskyCG:
     """
 
     def __init__(self, n: int, e: int) -> None:
-        self.n, self.e = n, e
-        f8, i8 = np.float64, np.int64
-        self.pores = np.full((e, 2), np.iinfo(i8).min, dtype=i8)  # never equal to real input
-        self.diag = np.empty(n, f8)
-        self.c_in = np.empty(n, f8)
-        self.c_out = np.empty(n, f8)
-        self.rhs = np.empty(n, f8)
-        self.x = np.zeros(n, f8)
-        self.x0 = np.zeros(n, f8)
-        self.ia = np.empty(e, i8)
-        self.ib = np.empty(e, i8)
-        self.gi = np.empty(e, f8)
+        self._allocate_system(n, e)
+        self.x = np.zeros(n, np.float64)
         self.m = 0
-        self.work_f = np.empty((5, n), f8)  # r, z, p, q, y of CG
-        self.root = np.empty(n, i8)
-        # factor
+        # factor (of the matrix of the last refresh; its size nf may differ from n)
         self.perm: np.ndarray | None = None
-        self.pinv = np.empty(n, i8)
         self.ordering_lnz = 0
-        self.cp = np.empty(n + 1, i8)
-        self.ci = np.empty(n + e, i8)
-        self.cx = np.empty(n + e, f8)
-        self.parent = np.empty(n, i8)
-        self.colcount = np.empty(n, i8)
-        self.lp = np.empty(n + 1, i8)
+        self._allocate_factor(n)
         self.li = np.empty(0, np.int32)
-        self.lx = np.empty(0, f8)
-        self.dinv = np.empty(n, f8)
-        self.work_i = np.empty((3, 2 * n), i8)
+        self.lx = np.empty(0, np.float64)
+        self.orderings = 0
         self.factored = False
         self.symbolic_valid = False  # lp/parent/colcount describe the current topology
         self.lnz = 0
@@ -347,6 +328,51 @@ class _LaggedCholeskyCG:
         self.iteration_cost = 0.0
         self.cycle_cost = 0.0
         self.cycle_solves = 0
+
+    def _allocate_system(self, n: int, e: int) -> None:
+        """Buffers of the system: n pores, e throats."""
+        self.n, self.e = n, e
+        f8, i8 = np.float64, np.int64
+        self.pores = np.full((e, 2), np.iinfo(i8).min, dtype=i8)  # never equal to real input
+        self.diag = np.empty(n, f8)
+        self.c_in = np.empty(n, f8)
+        self.c_out = np.empty(n, f8)
+        self.rhs = np.empty(n, f8)
+        self.x0 = np.zeros(n, f8)
+        self.ia = np.empty(e, i8)
+        self.ib = np.empty(e, i8)
+        self.gi = np.empty(e, f8)
+        self.work_f = np.empty((4, n), f8)  # r, z, p, q of CG
+        self.root = np.empty(n, i8)
+        self.pinv = np.empty(n, i8)
+        self.cp = np.empty(n + 1, i8)
+        self.ci = np.empty(n + e, i8)
+        self.cx = np.empty(n + e, f8)
+        self.work_i = np.empty((3, 2 * n), i8)
+
+    def _allocate_factor(self, n: int) -> None:
+        """Buffers of a factor of size n (except its entries li, lx, sized by the analysis)."""
+        f8, i8 = np.float64, np.int64
+        self.parent = np.empty(n, i8)
+        self.colcount = np.empty(n, i8)
+        self.lp = np.empty(n + 1, i8)
+        self.dinv = np.empty(n, f8)
+        self.y = np.empty(n, f8)  # workspace of the triangular solves
+
+    def resize(self, n: int, e: int) -> None:
+        """A new number of pores or throats (a triangle gained or lost at a line).
+
+        The pore ids of the triangulation stay put except at the lines, so the lagged factor
+        (applied to the first min(n, nf) pores, see ``_k.pcg``), its ordering (extended by the
+        new pores, eliminated last) and the warm start are kept: a full new ordering costs
+        more than a factorisation and was, at φ = 0.80, needed every few steps."""
+        x = self.x
+        self._allocate_system(n, e)
+        self.x = np.empty(n, np.float64)
+        k = min(n, x.size)
+        self.x[:k] = x[:k]
+        self.x[k:] = x.mean() if x.size else 0.0
+        self.symbolic_valid = False
 
     # -------------------------------------------------------------------- per step
     def load(self, pores: np.ndarray, g: np.ndarray, scale: float) -> bool:
@@ -385,8 +411,16 @@ class _LaggedCholeskyCG:
     def refresh(self) -> None:
         """Factorise the current matrix (ordering and symbolic analysis reused if valid)."""
         n = self.n
+        if self.lp.size != n + 1:
+            self._allocate_factor(n)
         if self.perm is None:
             self._order()
+        elif self.perm.size != n:
+            # pores gained or lost at the lines since the ordering: drop the lost ids and
+            # eliminate the new ones last (the fill check below reorders if that costs much)
+            old = self.perm
+            self.perm = np.concatenate([old[old < n], np.arange(old.size, n, dtype=np.int64)])
+        self.pinv[self.perm] = np.arange(n)  # (pinv is reallocated with the system)
         self._permute()
         if not self.symbolic_valid:
             lnz, flops = _k.symbolic_cholesky(
@@ -411,7 +445,7 @@ class _LaggedCholeskyCG:
             self.lp,
             self.li,
             self.lx,
-            self.work_f[0],
+            self.y,
             w[0, :n],
             w[1, :n],
             w[2, :n],
@@ -438,6 +472,7 @@ class _LaggedCholeskyCG:
         """A new fill-reducing ordering, the matrix permuted to it and its symbolic analysis;
         returns (entries of the factor, flops of a factorisation)."""
         self.perm = _fill_reducing_ordering(self.n, self.ia[: self.m], self.ib[: self.m])
+        self.orderings += 1
         self.pinv[self.perm] = np.arange(self.n)
         self._permute()
         lnz, flops = _k.symbolic_cholesky(
@@ -448,7 +483,8 @@ class _LaggedCholeskyCG:
         return lnz, flops
 
     def cg(self, atol: float, max_it: int) -> tuple[int, float, int]:
-        r, z, pv, q, y = self.work_f
+        r, z, pv, q = self.work_f
+        y = self.y
         its, rnorm, status = _k.pcg(
             self.ia,
             self.ib,
@@ -597,7 +633,13 @@ class PressureSolver:
         self._x: Any = None
         self._b: Any = None
         #: counters for diagnostics: solves, topology rebuilds, preconditioner rebuilds
-        self.stats = {"solves": 0, "topology_builds": 0, "pc_builds": 0, "iterations": 0}
+        self.stats = {
+            "solves": 0,
+            "topology_builds": 0,
+            "pc_builds": 0,
+            "orderings": 0,
+            "iterations": 0,
+        }
 
     # ------------------------------------------------------------------------ public
     def solve(
@@ -689,13 +731,13 @@ class PressureSolver:
         mu: float,
     ) -> FlowSolution:
         cs = self._compiled
-        if cs is None or pores.ndim != 2 or cs.n != n_pores or cs.e != pores.shape[0]:
+        if cs is None or pores.ndim != 2:
             _validate_pores(pores, n_pores)
-            new = _LaggedCholeskyCG(int(n_pores), int(pores.shape[0]))
-            if cs is not None and cs.n == new.n:
-                new.x[:] = cs.x  # same pores, other throats: keep the warm start
-            cs = self._compiled = new
+            cs = self._compiled = _LaggedCholeskyCG(int(n_pores), int(pores.shape[0]))
             self._refresh_next = True
+        elif cs.n != n_pores or cs.e != pores.shape[0]:
+            _validate_pores(pores, n_pores)
+            cs.resize(int(n_pores), int(pores.shape[0]))
         elif not np.array_equal(pores, cs.pores):
             _validate_pores(pores, n_pores)
         if pores.dtype != np.int64 or not pores.flags.c_contiguous:
@@ -719,8 +761,10 @@ class PressureSolver:
         its = 0
         for attempt in range(4):
             if self._refresh_next or not cs.factored:
+                orderings = cs.orderings
                 cs.refresh()
                 self.stats["pc_builds"] += 1
+                self.stats["orderings"] += cs.orderings - orderings
                 self._refresh_next = False
                 refreshed = True
                 its = 0

@@ -157,6 +157,41 @@ def test_pcg_matches_numpy(lagged):
         assert st == 0 and its == 2  # iteration cap
 
 
+@pytest.mark.parametrize("n_system", [24, 29, 33])
+def test_pcg_with_a_factor_of_another_size(n_system):
+    """After pores were gained or lost at a line the lagged factor has another size nf: the
+    preconditioner is R A⁻¹ Rᵀ on the first min(n, nf) pores and Jacobi on the rest."""
+    nf = 29
+    pores_f, g_f = random_network(nf, 35, 3)
+    A_f, _, _ = dense_reference(pores_f, g_f, nf)
+    perm = np.random.default_rng(5).permutation(nf).astype(np.int64)
+    status, lp, li, lx, _, _ = factorise(pores_f, g_f, nf, perm)
+    assert status == 0
+    dinv = np.empty(nf)
+    k.inverse_diagonal(lp, lx, dinv)
+    pores, g = random_network(n_system, 40, 4)
+    A, c_in, c_out = dense_reference(pores, g, n_system)
+    diag, c_in, c_out, ia, ib, gi, m = throat_form(pores, g, n_system)
+    # the preconditioner against its definition
+    r = np.random.default_rng(6).standard_normal(n_system)
+    z, y = np.empty(n_system), np.empty(nf)
+    k._precondition(lp, li, lx, dinv, perm, diag, r, z, y)
+    c = min(n_system, nf)
+    ref = np.empty(n_system)
+    pad = np.zeros(nf)
+    pad[:c] = r[:c]
+    ref[:c] = np.linalg.solve(A_f, pad)[:c]
+    ref[c:] = r[c:] / np.diag(A)[c:]
+    np.testing.assert_allclose(z, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+    # CG with it converges to the system's solution
+    b = 2.0 * c_in + 0.5 * c_out
+    x = np.zeros(n_system)
+    ws = [np.empty(n_system) for _ in range(4)] + [np.empty(nf)]
+    its, rnorm, st = k.pcg(ia, ib, gi, m, diag, b, x, 1e-13, 500, lp, li, lx, dinv, perm, *ws)
+    assert st == 1 and rnorm <= 1e-13
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9)
+
+
 def test_throat_flows_match_numpy():
     n = 17
     pores, g = random_network(n, 20, 3)
@@ -285,6 +320,50 @@ def test_compiled_solver_reproduces_scipy_lu_over_a_run(run_sequence):
         prev = th.pores
     assert changed >= 5  # the sequence really flips edges
     assert fast.stats["topology_builds"] >= changed
+
+
+def _split_throat(th, g, n, t):
+    """The network with internal throat t = (a, b) replaced by a new pore n between a and b
+    (two throats of twice the conductance): one pore and one throat more."""
+    a, b = th.pores[t]
+    fields = {}
+    for name in ("grains", "pores", "width", "length", "direction", "barycentres"):
+        arr = np.asarray(getattr(th, name))
+        fields[name] = np.concatenate([arr, arr[t : t + 1]])
+    fields["pores"][t] = [a, n]
+    fields["pores"][-1] = [n, b]
+    g2 = np.r_[g, g[t]]
+    g2[t] *= 2.0
+    g2[-1] *= 2.0
+    return replace(th, **fields), g2, n + 1
+
+
+@requires_petsc
+def test_compiled_solver_keeps_its_factor_and_ordering_when_pores_come_and_go(run_sequence):
+    """Pores gained or lost at a line resize the system; the solver keeps its lagged factor
+    and ordering (no new ordering) and still matches scipy's LU."""
+    sim, seq = run_sequence
+    nets = networks(sim, seq)
+    internal = [np.flatnonzero((th.pores >= 0).all(axis=1)) for th, _, _ in nets]
+    sequence = []
+    for i, (th, g, n) in enumerate(nets):
+        sequence.append((th, g, n))
+        if i % 3 == 1:  # one pore more, then two, then back
+            net1 = _split_throat(th, g, n, int(internal[i][5]))
+            sequence.append(net1)
+            sequence.append(_split_throat(*net1, int(internal[i][40])))
+    args = (1000.0, 0.0, sim.lx, sim.ly, sim.diameter, 1e-3)
+    fast, lu = PressureSolver("petsc", rtol=1e-12), PressureSolver("scipy")
+    sizes = set()
+    for th, g, n in sequence:
+        a = fast.solve(th, g, n, *args)
+        b = lu.solve(th, g, n, *args)
+        np.testing.assert_allclose(a.pressure, b.pressure, rtol=0, atol=1e-11 * 1000.0)
+        assert a.rel_residual <= 1e-12
+        sizes.add(n)
+    assert len(sizes) == 3
+    assert fast.stats["orderings"] == 1
+    assert fast.stats["pc_builds"] < len(sequence)
 
 
 @requires_petsc
