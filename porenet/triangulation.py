@@ -68,8 +68,10 @@ TIE_BREAK_SHEAR = 1e-7
 INCIRCLE_RTOL = 1e-10
 #: value of the second return of :func:`repair` when it fell back to :func:`triangulate`
 REPAIR_FALLBACK = -1
-#: the incremental path is used only while every edge spans less than this fraction of lx in x
-MAX_EDGE_DX_FRACTION = 0.25
+#: the incremental path is used only while every edge spans less than this fraction of lx in x:
+#: it places each vertex of a test at the minimum image of a grain it shares an edge with,
+#: which is the true image while edges span less than lx/2 (margin for the motion of a step)
+MAX_EDGE_DX_FRACTION = 0.45
 
 _SPARSE = "the grain layer is too sparse to form a periodic strip of pores between the lines"
 
@@ -314,9 +316,25 @@ def _edge_cols(n: int, quad: np.ndarray) -> np.ndarray:
     return q
 
 
-def _offsets(inc_x: np.ndarray, q: np.ndarray, lx: float) -> np.ndarray:
+def _offsets(
+    inc_x: np.ndarray, q: np.ndarray, lx: float, via1: np.ndarray | slice | None = None
+) -> np.ndarray:
+    """x offsets (3, Q) putting vertices 1..3 of each test quad at their image near vertex 0.
+
+    Each vertex is placed relative to a vertex it shares an edge with (exact while edges span
+    less than lx/2): vertices 1 and 2 relative to vertex 0; vertex 3 relative to vertex 0, or
+    for the columns ``via1`` (the previous chain grain of a boundary test, a neighbour of
+    vertex 1 only) relative to vertex 1's image."""
     xs = inc_x[q]
-    return lx * np.rint((xs[:1] - xs[1:]) / lx)
+    off = lx * np.rint((xs[:1] - xs[1:]) / lx)
+    if via1 is not None:
+        off[2, via1] = off[0, via1] + lx * np.rint((xs[1, via1] - xs[3, via1]) / lx)
+    return off
+
+
+def _prev_block(h: int, start: int = 0) -> slice:
+    """Columns of the previous-chain-grain tests among boundary blocks starting at ``start``."""
+    return slice(start + h, start + 2 * h)
 
 
 def _make_inc(
@@ -338,7 +356,9 @@ def _make_inc(
     qidx = np.ascontiguousarray(
         np.concatenate([_edge_cols(n, quad), _hull_blocks(n, quad, hull, hull_prev, hull_next)], 1)
     )
-    off = np.ascontiguousarray(_offsets(np.concatenate([x, syn_x, x[a]]), qidx, lx))
+    e = quad.shape[0]
+    off = _offsets(np.concatenate([x, syn_x, x[a]]), qidx, lx, _prev_block(hull.shape[0], e))
+    off = np.ascontiguousarray(off)
     return _IncState(
         qidx=qidx,
         off=off,
@@ -406,7 +426,7 @@ def _patch_inc(
         h = int(hull.shape[0])
         ext_x = np.concatenate([x, inc.syn_x, x[msrc]])
         qh = _hull_blocks(n, quad, hull, prev, nxt)
-        oh = _offsets(ext_x, qh, lx)
+        oh = _offsets(ext_x, qh, lx, _prev_block(h))
         cols_h = e_new + np.arange(3 * h)
     if te.size:
         qe[:, te] = _edge_cols(n, quad[te])
@@ -486,8 +506,7 @@ def _assemble(
         top, prev, nxt = _hull_chains(quad, hull, _sheared_x(p), lx)
         s4 = (lx * (y_in - y_out) / n) ** 2
         x = p[:, 0]
-        # the incremental path works in minimum image relative to the first vertex of each
-        # quad; a quad spans at most two edges, so it needs every edge shorter than lx/4 in x
+        # the incremental path places the vertices of each test by minimum image along edges
         edge_dx = x[edges[:, 1]] + edge_shift * lx - x[edges[:, 0]]
         if edge_dx.size and np.abs(edge_dx).max() < MAX_EDGE_DX_FRACTION * lx:
             inc = _make_inc(lx, y_in, y_out, quad, hull, top, prev, nxt, x, s4)
@@ -739,7 +758,7 @@ _EMPTY = np.zeros(0, dtype=np.int64)
 #: being x-monotone), ``"inverted"`` (a pore stays inverted), ``"nonlocal"`` (a boundary
 #: change that is not a single insertion/removal, e.g. a chain that would visit a grain
 #: twice), ``"max_ops"``, ``"certify"`` (the result failed its final check), ``"edge_dx"`` (an
-#: edge spans lx/4 or more in x).
+#: edge spans 0.45·lx or more in x).
 FALLBACK_COUNTS: dict[str, int] = {}
 
 
@@ -782,6 +801,7 @@ def _certify(
 
 
 def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int) -> float:
+    """Orientation of (a, b, c) (> 0: counter-clockwise); b and c must be neighbours of a."""
     xa, ya = px.item(a), y.item(a)
     bx = px.item(b) - xa
     bx -= lx * round(bx / lx)
@@ -790,11 +810,37 @@ def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int
     return bx * (y.item(c) - ya) - (y.item(b) - ya) * cx
 
 
-def _hull_det(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, y2: float, v: int) -> float:
+def _orient_around(
+    px: np.ndarray, y: np.ndarray, lx: float, o: int, a: int, b: int, c: int
+) -> float:
+    """Orientation of (a, b, c) with every vertex placed relative to their common neighbour o
+    (for triangles whose own edges are not edges yet: a flip's new pores, a chain removal)."""
+    xo = px.item(o)
+    xs = []
+    for v in (a, b, c):
+        dx = px.item(v) - xo
+        xs.append(dx - lx * round(dx / lx))
+    ax, bx, cx = xs
+    ya = y.item(a)
+    return (bx - ax) * (y.item(c) - ya) - (y.item(b) - ya) * (cx - ax)
+
+
+def _hull_det(
+    px: np.ndarray,
+    y: np.ndarray,
+    lx: float,
+    a: int,
+    b: int,
+    y2: float,
+    v: int,
+    via_a: bool = False,
+) -> float:
     """In-circle determinant of grain v against the circle through b, a and a's mirror image
     (y → y2 − y), i.e. the circle centred on the line through a and b (< 0: v inside).
 
     The same quad (b, a, a', v) and formula as the boundary columns of :func:`_quad_tests`.
+    v is placed relative to b, or with ``via_a`` relative to a (the previous chain grain is a
+    neighbour of a, not of b).
     """
     x0, y0 = px.item(b), y.item(b)
     bx = px.item(a) - x0
@@ -803,8 +849,12 @@ def _hull_det(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, y2: floa
     by = ya - y0
     cx = bx
     cy = y2 - ya - y0
-    dx = px.item(v) - x0
-    dx -= lx * round(dx / lx)
+    if via_a:
+        dx = px.item(v) - px.item(a)
+        dx = bx + dx - lx * round(dx / lx)
+    else:
+        dx = px.item(v) - x0
+        dx -= lx * round(dx / lx)
     dy = y.item(v) - y0
     o0 = bx * cy - by * cx
     o1 = dx * by - dy * bx
@@ -946,7 +996,7 @@ class _Flipper:
         p, a = self.quad[e1, :2].tolist()
         b = int(self.quad[e2, 1])
         f = self.top[e1]
-        if p == b or _orient_one(px, y, lx, p, b, a) <= 0.0:
+        if p == b or _orient_around(px, y, lx, a, p, b, a) <= 0.0:
             return None
         i, j = min(p, b), max(p, b)
         same = np.flatnonzero((self.edges[:, 0] == i) & (self.edges[:, 1] == j)).tolist()
@@ -1044,7 +1094,8 @@ def repair(
 
     Falls back to :func:`triangulate` (same lines) when a pore stays inverted, a boundary pore
     inverts otherwise or a chain stops being x-monotone, a grain reaches a line, a boundary change is not one of the local ones above, an
-    edge spans lx/4 or more in x (minimum-image limit, e.g. nx ≲ 5), or the result fails the
+    edge spans 0.45·lx or more in x (minimum-image limit: very narrow boxes, or a void almost
+    half the box wide), or the result fails the
     final check (every changed local Delaunay condition and orientation, see the module
     docstring). Every fallback result is the exact reference triangulation;
     ``FALLBACK_COUNTS`` counts them by reason.
@@ -1149,7 +1200,7 @@ def _repair(
         bad_now = _orient_one(px, y, lx, a, b, c) <= 0 or _orient_one(px, y, lx, b, a, d) <= 0
         if not bad_now:
             continue
-        if _orient_one(px, y, lx, a, d, c) > 0 and _orient_one(px, y, lx, d, b, c) > 0:
+        if _orient_one(px, y, lx, a, d, c) > 0 and _orient_around(px, y, lx, b, d, b, c) > 0:
             queue.extend(fl.flip(e))
             if fl.count > max_ops:
                 return _fallback(p, tri, "max_ops")
@@ -1182,7 +1233,7 @@ def _repair(
                 todo = fl.insert(e)
             else:
                 pv, nx = fl.neighbours(e)
-                if _hull_det(px, y, lx, a, b, y2[f], pv) < tol:
+                if _hull_det(px, y, lx, a, b, y2[f], pv, via_a=True) < tol:
                     todo = fl.remove(fl.end[(a, f)], e, px, y, lx)
                 elif _hull_det(px, y, lx, a, b, y2[f], nx) < tol:
                     todo = fl.remove(e, fl.start[(b, f)], px, y, lx)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -406,12 +408,24 @@ def test_repair_with_moved_lines_and_tiny_systems():
     tri2, n = repair(tri, pos, y_in=ly + 0.2 * lx / 8, y_out=-0.1 * lx / 8)
     ref = triangulate(pos, lx, ly + 0.2 * lx / 8, -0.1 * lx / 8)
     assert topology_key(tri2) == topology_key(ref) and tri2.y_in == ref.y_in
-    # nx = 3: edges span more than lx/4, repair always uses the full path
+    # nx = 3: edges span up to about lx/3, the incremental path still applies
     pos, lx, ly = rrn(3, 4, seed=1)
     tri = triangulate(pos, lx, ly, 0.0)
     check_invariants(tri, pos)
     tri2, n = repair(tri, pos)
-    assert n == REPAIR_FALLBACK and topology_key(tri2) == topology_key(tri)
+    assert n == 0 and topology_key(tri2) == topology_key(tri)
+
+
+@pytest.mark.parametrize("nx", [3, 4])
+def test_repair_in_narrow_boxes_equals_full(nx):
+    """Edges spanning more than lx/4 (a vertex two edges away can be beyond lx/2): every step
+    still equals the full triangulation, and for nx = 4 most steps stay incremental."""
+    flips, fallbacks = random_run(seed=2, steps=150, amplitude=0.02, nx=nx)
+    assert flips > 10
+    if nx == 4:
+        assert fallbacks == 0
+    stats = resting_run(seed=2, steps=200, nx=nx + 1)
+    assert stats["fallbacks"] == 0 and stats["hull_changes"] > 10
 
 
 def test_a_layer_too_sparse_for_one_strip_is_triangulated_as_torn():
@@ -446,3 +460,33 @@ def test_rebuilt_from_fields_repairs_like_the_original(tmp_path):
     assert na == nb >= 0
     assert topology_key(a) == topology_key(b) == topology_key(triangulate(moved, lx, ly, 0.0))
     assert edge_key(a) == edge_key(b)
+
+
+def test_voids_bridged_by_long_edges_keep_the_incremental_path():
+    """A late φ = 0.80 layer (40×40 grains, 78000 steps of a paper-preset run): a void near
+    the inlet is bridged by edges spanning up to 0.32·lx. Each vertex of a test is placed
+    relative to a grain it shares an edge with, so the incremental path stays exact up to
+    edges of 0.45·lx (it used to fall back on every step above lx/4)."""
+    data = np.load(Path(__file__).parent / "data" / "long_edges_40x40_phi080.npz")
+    pos, lx = data["positions"].copy(), float(data["lx"])
+    y_in, y_out, d = float(data["y_in"]), float(data["y_out"]), float(data["diameter"])
+    tri = triangulate(pos, lx, y_in, y_out)
+    x = pos[:, 0]
+    span = np.abs(x[tri.edges[:, 1]] + tri.edge_shift * lx - x[tri.edges[:, 0]]).max()
+    assert 0.25 * lx < span < 0.45 * lx
+    rng = np.random.default_rng(11)
+    FALLBACK_COUNTS.clear()
+    changes = 0
+    for step in range(40):
+        pos = pos + rng.normal(0.0, 0.01 * d, pos.shape)
+        pos[:, 1] = np.clip(pos[:, 1], y_out + 0.5 * d, y_in - 0.5 * d)
+        if step == 20:
+            tri = from_fields(tri)  # a checkpoint round trip rebuilds the cache
+        tri, n = repair(tri, pos)
+        assert n != REPAIR_FALLBACK, dict(FALLBACK_COUNTS)
+        changes += n
+        ref = triangulate(pos, lx, y_in, y_out)
+        assert topology_key(tri) == topology_key(ref), f"step {step}"
+        assert edge_key(tri) == edge_key(ref), f"step {step}"
+    assert changes > 20 and not FALLBACK_COUNTS
+    check_invariants(tri, pos)
