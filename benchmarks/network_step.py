@@ -9,7 +9,8 @@ and the slide rule (the comparison, in the same process), incremental triangulat
 full re-triangulation path as the baseline at the smallest size. ``--profile``: 40×40 grains,
 both rules, in the free phase (the first ``--steps`` steps from the lattice, φ = 0.71) and
 in the jammed phase (from ``benchmarks/data/jammed_40x40_phi057.npz``: a φ = 0.57 layer after
-5000 stop-rule steps), with the split per step (triangulation, throats, pressure, drag,
+5000 stop-rule steps) and in the late phase of a φ = 0.80 run (``late_40x40_phi080.npz``, also
+on the full re-triangulation path as a baseline), with the split per step (triangulation, throats, pressure, drag,
 contacts, bookkeeping) and the contact step alone (one step's inputs replayed, so the
 rest of the step does not evict its data from the caches). Tables are printed and stored in benchmarks/results/*.json.
 """
@@ -32,6 +33,9 @@ from porenet.simulation import NetworkState, Simulation
 
 HERE = Path(__file__).resolve().parent
 JAMMED = HERE / "data" / "jammed_40x40_phi057.npz"
+#: a φ = 0.80 layer after 78000 stop-rule steps of a paper-preset run (seed 1, commit 6c66b88):
+#: dendrites, and a void near the inlet bridged by edges spanning 0.32·lx
+LATE = HERE / "data" / "late_40x40_phi080.npz"
 
 
 def config(n: int, porosity: float, rule: str, path: str = "incremental") -> SimulationConfig:
@@ -52,6 +56,8 @@ def measure(sim: Simulation, steps: int, warmup: int = 20) -> dict:
         sim.step()
     for k in sim.timings:
         sim.timings[k] = 0.0
+    stats0 = dict(sim._solver.stats)
+    fallbacks0 = sim.fallbacks
     t0 = time.perf_counter()
     for _ in range(steps):
         sim.step()
@@ -65,12 +71,17 @@ def measure(sim: Simulation, steps: int, warmup: int = 20) -> dict:
         "us_per_grain_step": wall / steps / n * 1e6,
         "split_ms": {k: v / steps * 1e3 for k, v in sim.timings.items()},
         "contacts_per_step": float(np.mean(sim.series["contacts"][-steps:])),
+        # per measured step: solves, new orderings, factorisations, CG iterations
+        "solver": {k: (sim._solver.stats[k] - stats0[k]) / steps for k in stats0},
+        "fallbacks_per_step": (sim.fallbacks - fallbacks0) / steps,
     }
 
 
-def jammed_simulation(rule: str) -> Simulation:
-    data = np.load(JAMMED)
-    cfg = config(40, float(data["porosity"]), rule)
+def jammed_simulation(
+    rule: str, path: Path = JAMMED, triangulation: str = "incremental"
+) -> Simulation:
+    data = np.load(path)
+    cfg = config(40, float(data["porosity"]), rule, triangulation)
     state = NetworkState(
         step=0, time=0.0, positions=data["positions"].copy(), velocities=data["velocities"].copy()
     )
@@ -128,19 +139,33 @@ def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
 
 
 def profile(steps: int) -> list[dict]:
+    """Free, jammed and late (φ = 0.80) phases, both rules; in the late phase also the stop
+    rule on the full re-triangulation path, which is what every step of such a layer cost
+    before the incremental path accepted edges longer than lx/4 (the baseline of that fix)."""
     rows = []
-    for phase in ("free", "jammed"):
-        for rule in ("stop", "slide"):
-            sim = Simulation(config(40, 0.71, rule)) if phase == "free" else jammed_simulation(rule)
-            r = measure(sim, steps if phase == "free" else max(50, steps // 5))
-            r.update(phase=phase, rule=rule, side=40)
-            r["contact_step_alone_ms"] = contact_step_alone(sim, 500 if rule == "stop" else 20)
-            rows.append(r)
-            print(
-                _line(f"40x40 {phase} {rule}", r)
-                + f"; contact step alone {r['contact_step_alone_ms']:.3f} ms",
-                flush=True,
-            )
+    cases = [("free", r, "incremental") for r in ("stop", "slide")]
+    cases += [("jammed", r, "incremental") for r in ("stop", "slide")]
+    cases += [
+        ("late", "stop", "incremental"),
+        ("late", "stop", "full"),
+        ("late", "slide", "incremental"),
+    ]
+    for phase, rule, path in cases:
+        if phase == "free":
+            sim = Simulation(config(40, 0.71, rule))
+        else:
+            sim = jammed_simulation(rule, JAMMED if phase == "jammed" else LATE, path)
+        r = measure(sim, steps if phase == "free" else max(50, steps // 5))
+        r.update(phase=phase, rule=rule, side=40, path=path)
+        r["contact_step_alone_ms"] = contact_step_alone(sim, 500 if rule == "stop" else 20)
+        rows.append(r)
+        print(
+            _line(f"40x40 {phase} {rule} {path}", r)
+            + f"; contact step alone {r['contact_step_alone_ms']:.3f} ms; per step: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in r["solver"].items())
+            + f", fallbacks {r['fallbacks_per_step']:.2f}",
+            flush=True,
+        )
     return rows
 
 
