@@ -191,9 +191,29 @@ def run_task(config: SimulationConfig, task: SweepTask) -> dict:
         raise
 
 
+class _WorkerStop:
+    """Whether this pool worker process has seen an interrupt (Ctrl-C or SIGTERM).
+
+    The pool hands a worker its next task before the current one ends (tasks wait in its call
+    queue, where the parent can no longer cancel them): a worker whose run was interrupted
+    must not start them, or it keeps computing after the sweep was stopped. One flag per
+    worker process, never set in the parent."""
+
+    interrupted = False
+
+
 def _run_task_args(args: tuple[SimulationConfig, SweepTask]) -> tuple[SweepTask, dict]:
     config, task = args
-    return task, run_task(config, task)
+    if _WorkerStop.interrupted:
+        return task, {"status": "not started", "folder": str(task.folder)}
+    try:
+        summary = run_task(config, task)
+    except KeyboardInterrupt:
+        _WorkerStop.interrupted = True
+        raise
+    if summary.get("status") == "interrupted":
+        _WorkerStop.interrupted = True
+    return task, summary
 
 
 def run_sweep(

@@ -519,3 +519,27 @@ def test_checkpoints_without_a_stored_config_are_checked_by_geometry_and_seed(
     (folder / "config.toml").write_text(text.replace(*edit))
     assert porenet_main(["resume", str(folder), "--quiet"]) == 2
     assert key in one_error_line(capsys.readouterr().err)
+
+
+def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path):
+    """Ctrl-C (SIGINT to the whole process group) during `porenet sweep --jobs 2`: the two
+    running runs end interrupted and the runs waiting in the workers' queue never start (they
+    used to start after the interrupt and keep the workers computing)."""
+    out = tmp_path / "s"
+    proc = _cli(
+        "sweep", "--grains", "8", "--set", "run.checkpoint_every=5", "--set",
+        "run.steady_tol=1e-12", "--porosity", "0.6,0.65,0.7", "--realizations", "2", "--jobs", "2",
+        "--max-steps", "100000", "--out", str(out), start_new_session=True,
+    )  # fmt: skip
+    t0 = time.monotonic()
+    while len(list(out.glob("*/seed_*/checkpoint.npz"))) < 2:
+        assert time.monotonic() - t0 < 120, "the two first runs never checkpointed"
+        time.sleep(0.05)
+    time.sleep(1.0)  # both are stepping
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    folders = sorted(out.glob("*/seed_*"))
+    assert len(folders) == 2, [str(f) for f in folders]
+    for f in folders:
+        assert json.loads((f / "summary.json").read_text())["status"] == "interrupted"
