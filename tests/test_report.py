@@ -97,6 +97,35 @@ def test_tiny_report_end_to_end(tmp_path):
     # every run folder's commit is listed (the runs may predate the page's commit)
     assert sum(numbers["run_commits"].values()) == span["runs"]
     assert "commits of the runs" in text
+    assert numbers["sensitivity_not_run"] == []
+    # the page again from the finished runs alone: a missing sensitivity case is listed as
+    # not computed and not rerun; a missing main run is an error naming it
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs" / "sensitivity" / "pressure_x10")
+    index = build_report(
+        "tiny",
+        jobs=1,
+        runs_dir=tmp_path / "runs",
+        docs_dir=tmp_path / "docs",
+        log=lambda *a: None,
+        existing_runs_only=True,
+    )
+    assert not (tmp_path / "runs" / "sensitivity" / "pressure_x10").exists()
+    again = json.loads((tmp_path / "docs" / "numbers.json").read_text())
+    assert again["sensitivity_not_run"] == ["`pressure_x10` at φ = 0.71"]
+    assert "`pressure_x10` at φ = 0.71" in index.read_text()
+    assert again["fit"] == numbers["fit"] and again["kappa"] == numbers["kappa"]
+    shutil.rmtree(tmp_path / "runs" / "main" / "phi_0.570" / "seed_0002")
+    with pytest.raises(InputError, match="main runs are not finished"):
+        build_report(
+            "tiny",
+            jobs=1,
+            runs_dir=tmp_path / "runs",
+            docs_dir=tmp_path / "docs",
+            log=lambda *a: None,
+            existing_runs_only=True,
+        )
 
 
 @pytest.mark.mpi

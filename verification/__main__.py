@@ -16,6 +16,12 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--runs-dir", help="where the runs go (default out/report/<preset>)")
     r.add_argument("--docs-dir", help="where the report goes (default docs/report/<preset>)")
+    r.add_argument(
+        "--existing-runs-only",
+        action="store_true",
+        help="start no run: analyse the finished runs (sensitivity cases not finished are "
+        "listed as not computed)",
+    )
     sub.add_parser("cell", help="the Stokes-cell verification document (docs/verification.md)")
     c = sub.add_parser("contact-rules", help="the contact-rule study (docs/contact_rules.md)")
     c.add_argument("--jobs", type=int, default=2)
@@ -26,7 +32,11 @@ def main(argv: list[str] | None = None) -> int:
             from verification.report import build_report
 
             build_report(
-                args.preset, jobs=args.jobs, runs_dir=args.runs_dir, docs_dir=args.docs_dir
+                args.preset,
+                jobs=args.jobs,
+                runs_dir=args.runs_dir,
+                docs_dir=args.docs_dir,
+                existing_runs_only=args.existing_runs_only,
             )
         elif args.what == "contact-rules":
             from verification.contact_rules import build

@@ -35,6 +35,7 @@ from porenet.analysis import (
     touching_pairs,
 )
 from porenet.curve import PermeabilityCurve
+from porenet.errors import InputError
 from porenet.io import provenance, read_npz, write_json_atomic, write_text_atomic
 from porenet.params import SimulationConfig
 from porenet.runner import resume_run
@@ -445,7 +446,13 @@ def build_report(
     runs_dir: Path | None = None,
     docs_dir: Path | None = None,
     log=print,
+    existing_runs_only: bool = False,
 ) -> Path:
+    """Run the preset's runs (finished ones are reused), analyse them, write the page.
+
+    ``existing_runs_only``: start no run; every main run must be finished, and sensitivity
+    cases whose runs are not all finished are listed on the page as not computed (for a page
+    made within a time budget, or a rerun of the analysis alone)."""
     t_start = time.perf_counter()
     preset = PRESETS[preset_name]
     runs = Path(runs_dir or ROOT / "out" / "report" / preset.name)
@@ -464,7 +471,15 @@ def build_report(
     # higher porosities take more steps to settle: start them first, so that no job is left
     # alone with a long run at the end
     main_tasks = tasks_for(main_runs, sorted(preset.porosities, reverse=True), preset.realizations)
-    run_sweep(config, main_tasks, jobs=jobs)
+    if existing_runs_only:
+        missing = [t.folder for t in main_tasks if not is_finished(t.folder)]
+        if missing:
+            raise InputError(
+                f"{len(missing)} of the {len(main_tasks)} main runs are not finished (e.g. "
+                f"{str(missing[0])!r}); run the report without --existing-runs-only first"
+            )
+    else:
+        run_sweep(config, main_tasks, jobs=jobs)
 
     # 2. analysis -----------------------------------------------------------------------------
     from porenet.analysis import DEFAULT_DELTA
@@ -545,15 +560,21 @@ def build_report(
     dp = config.flow.pressure_drop
     alt_curve = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
 
+    sens_not_run: list[str] = []
+
     def sens_case(phi: float, label: str, overrides: dict, extend_to: int | None = None):
         cfg = config.with_overrides(overrides)
         folder = runs / "sensitivity" / label
-        if extend_to is None:
+        folders = [run_folder(folder, phi, s) for s in sens_seeds]
+        if existing_runs_only:
+            if not all(is_finished(f) for f in folders):
+                sens_not_run.append(f"`{label}` at φ = {phi:.2f}")
+                return None
+        elif extend_to is None:
             run_sweep(cfg, tasks_for(folder, [phi], len(sens_seeds)), jobs=jobs)
         else:
             sources = [run_folder(main_runs, phi, s) for s in sens_seeds]
-            extend_runs(sources, [run_folder(folder, phi, s) for s in sens_seeds], extend_to, jobs)
-        folders = [run_folder(folder, phi, s) for s in sens_seeds]
+            extend_runs(sources, folders, extend_to, jobs)
         sens_steps.setdefault(phi, {})[label] = _mean_steady_steps(folders)
         return _sens_row(label, folders, d, lx_of[phi])
 
@@ -600,7 +621,7 @@ def build_report(
             rows.append(sens_case(phi, "step_cap_x2", {}, extend_to=2 * preset.max_steps))
         if alt_curve.is_file():
             rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
-        sens_by_phi[phi] = rows
+        sens_by_phi[phi] = [r for r in rows if r is not None]
     sens_phi = preset.sensitivity_porosities[0]
     sens_rows = sens_by_phi[sens_phi]
     delta_table = delta_sensitivity(
@@ -627,6 +648,7 @@ def build_report(
         "flatness": {str(p): {k: asdict(f) for k, f in v.items()} for p, v in flatness.items()},
         "run_commits": run_commits(runs),
         "sensitivity_steps": {str(p): v for p, v in sens_steps.items()},
+        "sensitivity_not_run": sens_not_run,
         "config": config.to_dict(),
         "peaks": {str(p): [float(a) for a in peaks[p].angles] for p in peaks},
         "interior_peaks": {str(p): [float(a) for a in v.angles] for p, v in interior_peaks.items()},
@@ -673,6 +695,7 @@ def build_report(
                 comparison=comparison,
                 run_commits=numbers["run_commits"],
                 sens_steps=sens_steps,
+                sens_not_run=sens_not_run,
             )
         ),
     )
@@ -704,6 +727,7 @@ class ReportData:
     comparison: list
     run_commits: dict
     sens_steps: dict
+    sens_not_run: list
 
 
 def _markdown(r: ReportData) -> str:
@@ -904,6 +928,14 @@ def _markdown(r: ReportData) -> str:
                 ],
                 rows,
             ),
+            "",
+        ]
+    if r.sens_not_run:
+        lines += [
+            "Not computed for this page (it was made from the finished runs alone, "
+            "`--existing-runs-only`, within the session's time): "
+            + ", ".join(r.sens_not_run)
+            + ".",
             "",
         ]
     lines += [
