@@ -584,6 +584,29 @@ def build_report(
         base_folders = [run_folder(main_runs, phi, s) for s in sens_seeds]
         sens_steps[phi] = {"reference": _mean_steady_steps(base_folders)}
         rows = [_sens_row("reference", base_folders, d, lx_of[phi])]
+        # cheapest first, so that a page made within a time budget has the most cases: the
+        # slide rule (DESIGN §3.7's comparison case; it never settles) runs to its own stated
+        # cap, the Δt case takes twice the steps
+        if config.dynamics.contact_rule == "stop":
+            rows.append(
+                sens_case(
+                    phi,
+                    "contact_rule_slide",
+                    {
+                        "dynamics.contact_rule": "slide",
+                        "run.max_steps": min(preset.max_steps, preset.slide_max_steps),
+                    },
+                )
+            )
+        rows.append(sens_case(phi, "pressure_x10", {"flow.pressure_drop": 10 * dp}))
+        rows.append(sens_case(phi, "pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
+        rows.append(
+            sens_case(phi, "reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
+        )
+        if config.dynamics.contact_rule == "stop" and config.dynamics.line_push == "along_flow":
+            rows.append(sens_case(phi, "line_push_project", {"dynamics.line_push": "project"}))
+        if alt_curve.is_file():
+            rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
         rows.append(
             sens_case(
                 phi,
@@ -596,31 +619,9 @@ def build_report(
                 },
             )
         )
-        rows.append(sens_case(phi, "pressure_x10", {"flow.pressure_drop": 10 * dp}))
-        rows.append(sens_case(phi, "pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
-        rows.append(
-            sens_case(phi, "reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
-        )
-        # the modelling choices of DESIGN §3.7–3.8 against their comparison cases; sliding
-        # never settles, so it runs to its own (stated) cap
-        if config.dynamics.contact_rule == "stop":
-            rows.append(
-                sens_case(
-                    phi,
-                    "contact_rule_slide",
-                    {
-                        "dynamics.contact_rule": "slide",
-                        "run.max_steps": min(preset.max_steps, preset.slide_max_steps),
-                    },
-                )
-            )
-            if config.dynamics.line_push == "along_flow":
-                rows.append(sens_case(phi, "line_push_project", {"dynamics.line_push": "project"}))
         # whether the cap is late enough: the capped main runs continued to twice the cap
         if any(_summary(f)["status"] != "steady" for f in base_folders):
             rows.append(sens_case(phi, "step_cap_x2", {}, extend_to=2 * preset.max_steps))
-        if alt_curve.is_file():
-            rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
         sens_by_phi[phi] = [r for r in rows if r is not None]
     sens_phi = preset.sensitivity_porosities[0]
     sens_rows = sens_by_phi[sens_phi]
