@@ -744,8 +744,9 @@ def _markdown(r: ReportData) -> str:
         "parallel jobs (from the run folders' file times: first start to last finish); the "
         f"main runs took {run_wall:.0f} s of run time summed over runs"
         f"; this invocation took {wall:.0f} s wall time, reusing finished runs from "
-        f"`out/report/{preset.name}/`. Every number below is computed by the code at the commit given in the "
-        "provenance section; the paper's values are quoted from its text.",
+        f"`out/report/{preset.name}/`. Every number below is computed from the runs, made by the code "
+        "at the commits listed in the provenance section, and analysed by the code at the "
+        "commit given there; the paper's values are quoted from its text.",
         "",
     ]
     if curve.provisional:
