@@ -229,6 +229,7 @@ def plot_histograms(
     paper_peaks: Mapping[float, Sequence[float]] | None = None,
     *,
     interior: Mapping[float, HistogramStats] | None = None,
+    paper_ranges: Mapping[float, tuple[float, float]] | None = None,
     density: bool = False,
     show_peaks: bool = True,
     peak_kwargs: Mapping[str, object] | None = None,
@@ -241,8 +242,9 @@ def plot_histograms(
     by :func:`~porenet.analysis.histogram_peaks` (options ``peak_kwargs``, unfolded so that both
     α and 180° − α are marked) are drawn as red dotted lines; ``paper_peaks`` maps φ to the
     angles the paper reports (e.g. ``{0.57: [25, 90, 155], 0.71: [60, 120]}``), drawn as grey
-    dashed lines. ``interior`` (same porosities) adds a second set of panels below, for the
-    pairs away from the inlet and outlet lines.
+    dashed lines, and ``paper_ranges`` maps φ to a range (lo, hi) in degrees it describes (e.g.
+    the flat 50°–130° at φ = 0.80), shaded grey. ``interior`` (same porosities) adds a second
+    set of panels below, for the pairs away from the inlet and outlet lines.
     """
     require(len(stats_by_porosity) >= 1, "plot_histograms needs at least one porosity")
     phis = sorted(stats_by_porosity)
@@ -270,6 +272,7 @@ def plot_histograms(
                 stats[phi],
                 title + (f"\n{note}" if note else ""),
                 (paper_peaks or {}).get(phi),
+                (paper_ranges or {}).get(phi),
                 density=density,
                 show_peaks=show_peaks,
                 peak_kwargs=peak_kwargs,
@@ -282,6 +285,7 @@ def _histogram_panel(
     st: HistogramStats,
     title: str,
     paper_peaks: Sequence[float] | None,
+    paper_range: tuple[float, float] | None,
     *,
     density: bool,
     show_peaks: bool,
@@ -321,6 +325,8 @@ def _histogram_panel(
                 )
     for i, a in enumerate(paper_peaks or ()):
         ax.axvline(a, color="0.4", ls="--", lw=1.0, label="paper" if i == 0 else None)
+    if paper_range is not None:
+        ax.axvspan(*paper_range, color="0.5", alpha=0.15, lw=0, label="paper: flat")
     ax.set_xlim(0, 180)
     ax.set_xticks(np.arange(0, 181, 30))
     ax.set_xlabel("α (degrees)")

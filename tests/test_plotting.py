@@ -70,7 +70,9 @@ def test_plot_histograms(tmp_path):
     out2 = plot_histograms(tmp_path / "h.png", {0.7: stats[0.71]}, density=True)
     assert_png(out2, tmp_path)  # overwrite in place
     (tmp_path / "two").mkdir()
-    out3 = plot_histograms(tmp_path / "two" / "h.png", stats, interior=stats)  # two sets
+    out3 = plot_histograms(
+        tmp_path / "two" / "h.png", stats, interior=stats, paper_ranges={0.80: (50.0, 130.0)}
+    )  # two sets of panels, and the paper's flat range shaded
     assert_png(out3, tmp_path / "two")
     with pytest.raises(InputError, match="interior histograms"):
         plot_histograms(tmp_path / "two" / "h3.png", stats, interior={0.57: stats[0.57]})

@@ -536,7 +536,13 @@ def build_report(
                 folder, docs / f"anim_{phi:.2f}.gif", fps=8, every=max(1, -(-n_snaps // 60))
             )
             anim_gifs[phi] = gif.name
-    plot_histograms(docs / "grud.png", hist, PAPER["peak_angles"], interior=hist_in)
+    plot_histograms(
+        docs / "grud.png",
+        hist,
+        PAPER["peak_angles"],
+        interior=hist_in,
+        paper_ranges=PAPER["flat_range"],
+    )
     plot_kappa_vs_porosity(docs / "kappa_p.png", phis, kmean, kse, fit)
     table = curve.table_arrays() if hasattr(curve, "table_arrays") else None
     w = np.array([r["w_over_d"] for r in curve.table])
