@@ -102,23 +102,8 @@ def test_tiny_report_end_to_end(tmp_path):
     # not computed and not rerun; a missing main run is an error naming it
     import shutil
 
-    shutil.rmtree(tmp_path / "runs" / "sensitivity" / "pressure_x10")
-    index = build_report(
-        "tiny",
-        jobs=1,
-        runs_dir=tmp_path / "runs",
-        docs_dir=tmp_path / "docs",
-        log=lambda *a: None,
-        existing_runs_only=True,
-    )
-    assert not (tmp_path / "runs" / "sensitivity" / "pressure_x10").exists()
-    again = json.loads((tmp_path / "docs" / "numbers.json").read_text())
-    assert again["sensitivity_not_run"] == ["`pressure_x10` at φ = 0.71"]
-    assert "`pressure_x10` at φ = 0.71" in index.read_text()
-    assert again["fit"] == numbers["fit"] and again["kappa"] == numbers["kappa"]
-    shutil.rmtree(tmp_path / "runs" / "main" / "phi_0.570" / "seed_0002")
-    with pytest.raises(InputError, match="main runs are not finished"):
-        build_report(
+    def from_existing_runs():
+        return build_report(
             "tiny",
             jobs=1,
             runs_dir=tmp_path / "runs",
@@ -126,6 +111,17 @@ def test_tiny_report_end_to_end(tmp_path):
             log=lambda *a: None,
             existing_runs_only=True,
         )
+
+    shutil.rmtree(tmp_path / "runs" / "sensitivity" / "pressure_x10")
+    index = from_existing_runs()
+    assert not (tmp_path / "runs" / "sensitivity" / "pressure_x10").exists()
+    again = json.loads((tmp_path / "docs" / "numbers.json").read_text())
+    assert again["sensitivity_not_run"] == ["`pressure_x10` at φ = 0.71"]
+    assert "`pressure_x10` at φ = 0.71" in index.read_text()
+    assert again["fit"] == numbers["fit"] and again["kappa"] == numbers["kappa"]
+    shutil.rmtree(tmp_path / "runs" / "main" / "phi_0.570" / "seed_0002")
+    with pytest.raises(InputError, match="main runs are not finished"):
+        from_existing_runs()
 
 
 @pytest.mark.mpi
