@@ -90,10 +90,12 @@ def test_tiny_report_end_to_end(tmp_path):
     for q in ("most frequent angle, φ = 0.57", "preferred angle, φ = 0.71", "fit a", "fit b"):
         assert q in quantities
     assert sum(q.startswith("steps to the steady state") for q in quantities) == 3
-    assert sum(q.startswith("flatness of N(α) over 50°–130°") for q in quantities) == 2
+    # at 0.80 (the paper's statement) for all pairs and away from the lines; at 0.57 and 0.71
+    # for comparison
+    assert sum(q.startswith("flatness of N(α) over 50°–130°") for q in quantities) == 4
     assert all(c["verdict"] for c in numbers["comparison"])
     assert "| quantity | ours | paper | verdict |" in text
-    assert set(numbers["flatness"]) == {"0.8"}
+    assert set(numbers["flatness"]) == {"0.57", "0.71", "0.8"}
     # every run folder's commit is listed (the runs may predate the page's commit)
     assert sum(numbers["run_commits"].values()) == span["runs"]
     assert "commits of the runs" in text

@@ -333,7 +333,10 @@ def comparison_rows(
                 error=float(err[0]),
             )
     for phi, which in flatness.items():
+        stated = phi in PAPER["flat_range"]
         for key, label in (("all", "all pairs"), ("interior", "pairs away from the lines")):
+            if key == "interior" and not stated:
+                continue
             f = which[key]
             if not np.isfinite(f.p_value):
                 ours = "no test (no pairs in the range, or one realization)"
@@ -346,12 +349,18 @@ def comparison_rows(
                     f"{100 * f.fraction:.0f} % of the pairs (uniform: "
                     f"{100 * f.uniform_fraction:.0f} %)"
                 )
-                verdict = "flat within the scatter" if f.p_value >= 0.01 else "not flat (p < 0.01)"
+                verdict = (
+                    "flat within the scatter"
+                    if f.p_value >= 0.01
+                    else f"not flat within the scatter (p < 0.01; largest/smallest "
+                    f"{f.max_over_min:.2f})"
+                )
             add(
                 f"flatness of N(α) over {f.lo:.0f}°–{f.hi:.0f}°, φ = {phi:.2f}, {label}",
                 ours,
-                "approximately the same probability",
+                "approximately the same probability" if stated else "— (for comparison)",
                 verdict,
+                porosity=phi,
                 **asdict(f),
             )
     for name, ours, err, paper in (
@@ -500,11 +509,12 @@ def build_report(
         interior_peaks[phi] = histogram_peaks(hist_in[phi], fold=True)
         peak_err[phi] = peak_uncertainty(hist[phi], fold=True).rms
         interior_peak_err[phi] = peak_uncertainty(hist_in[phi], fold=True).rms
-        if phi in PAPER["flat_range"]:
-            flatness[phi] = {
-                "all": range_flatness(hist[phi], *PAPER["flat_range"][phi]),
-                "interior": range_flatness(hist_in[phi], *PAPER["flat_range"][phi]),
-            }
+        # over the range the paper calls flat at 0.80; at the other porosities for comparison
+        ((flat_lo, flat_hi),) = PAPER["flat_range"].values()
+        flatness[phi] = {
+            "all": range_flatness(hist[phi], flat_lo, flat_hi),
+            "interior": range_flatness(hist_in[phi], flat_lo, flat_hi),
+        }
     kstats = _porosity_stats(config, main_runs, preset.porosities, seeds)
     phis = np.array(preset.porosities)
     kmean = np.array([kstats[p]["kappa_ratio_mean"] for p in preset.porosities])
@@ -1098,7 +1108,6 @@ def _step_cap_effect(sens_rows: list) -> str | None:
 
 def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -> str:
     parts = []
-    by_q = {c["quantity"]: c for c in comparison}
     if preset.grains < 40 or preset.realizations < 5:
         parts.append(
             f"This preset is smaller than the paper's ({preset.grains}×{preset.grains} "
@@ -1157,20 +1166,48 @@ def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -
     steps = _steps_discussion(kstats, sens_steps)
     if steps:
         parts.append(steps)
-    shape = [
-        f"{c['quantity']}: {c['verdict']}"
-        for q, c in by_q.items()
-        if q.startswith("flatness") or q.startswith("chevron")
-    ]
+    shape = _shape_discussion(comparison)
     if shape:
-        parts.append(
-            "Shape of the histograms: "
-            + "; ".join(shape)
-            + ". The flatness test weighs each bin by its standard error over the "
-            "realizations: p ≥ 0.01 means the bins are as level as the scatter between "
-            "realizations allows one to tell."
-        )
+        parts.append(shape)
     return "\n\n".join(parts)
+
+
+def _shape_discussion(comparison: list[dict]) -> str | None:
+    """The flat range at 0.80 against the same measure at the other porosities, and the
+    chevron angle."""
+    flat = [
+        c
+        for c in comparison
+        if c["quantity"].startswith("flatness") and "all pairs" in c["quantity"]
+    ]
+    flat = [c for c in flat if np.isfinite(c.get("p_value", float("nan")))]
+    text = []
+    if flat:
+        text.append(
+            f"Shape: over {flat[0]['lo']:.0f}°–{flat[0]['hi']:.0f}° (all pairs) the largest bin "
+            "is "
+            + ", ".join(
+                f"{c['max_over_min']:.2f}× the smallest at φ = {c['porosity']:.2f}" for c in flat
+            )
+            + "; the bins scatter by "
+            + ", ".join(
+                f"{100 * c['spread']:.0f} % ({100 * c['noise']:.0f} % from realization scatter)"
+                for c in flat
+            )
+            + " about their mean, and the range holds "
+            + ", ".join(f"{100 * c['fraction']:.0f} %" for c in flat)
+            + f" of the pairs (uniform α: {100 * flat[0]['uniform_fraction']:.0f} %). The χ² "
+            "test weighs each bin by its standard error over the realizations: p ≥ 0.01 means "
+            "the bins are as level as that scatter allows one to tell."
+        )
+    chevron = next((c for c in comparison if c["quantity"].startswith("chevron")), None)
+    if chevron is not None:
+        text.append(
+            f"The chevron angle, our main peak away from the lines at φ = 0.71, is "
+            f"{chevron['ours']}: {chevron['verdict']} of 30°–90° found in the experiments the "
+            "paper cites."
+        )
+    return " ".join(text) or None
 
 
 def _fit_discussion(fit) -> str:
