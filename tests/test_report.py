@@ -100,6 +100,12 @@ def test_tiny_report_end_to_end(tmp_path):
     assert sum(numbers["run_commits"].values()) == span["runs"]
     assert "commits of the runs" in text
     assert numbers["sensitivity_not_run"] == []
+    # how the histograms form, from the snapshots (tiny preset: every 10 steps)
+    assert set(numbers["histogram_history"]) == {"0.57", "0.71", "0.8"}
+    stages = numbers["histogram_history"]["0.57"]
+    assert [r["fraction"] for r in stages] == [0.1, 0.25, 0.5, 1.0]
+    assert stages[0]["mean_step"] < stages[-1]["mean_step"]
+    assert "How the histograms form" in text
     # the page again from the finished runs alone: a missing sensitivity case is listed as
     # not computed and not rerun; a missing main run is an error naming it
     import shutil

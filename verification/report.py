@@ -13,6 +13,7 @@ permeability curve, or the paper's text (quoted as such).
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -151,6 +152,67 @@ def _angles_for(
             pairs = pairs[inside[pairs[:, 0]] & inside[pairs[:, 1]]]
         out.append(pair_angles(pos, pairs, lx))
     return out
+
+
+#: stages of a run (fractions of its snapshots) at which the report shows the histograms forming
+HISTORY_FRACTIONS = (0.1, 0.25, 0.5, 1.0)
+
+
+def histogram_history(folders: list[Path], d: float, lx: float, flat_range) -> list[dict]:
+    """How the angle histogram forms: at each of ``HISTORY_FRACTIONS`` of every run's
+    snapshots (run.snapshot_every), the mean number of touching pairs, the folded peaks of the
+    averaged N(α) and the share of pairs in ``flat_range`` (degrees). Empty without snapshots."""
+    from porenet.analysis import DEFAULT_DELTA
+    from porenet.snapshots import snapshot_files
+
+    stages: dict[float, list[np.ndarray]] = {f: [] for f in HISTORY_FRACTIONS}
+    steps: dict[float, list[int]] = {f: [] for f in HISTORY_FRACTIONS}
+    for folder in folders:
+        files = snapshot_files(folder)
+        if len(files) < 2:
+            return []
+        for frac in HISTORY_FRACTIONS:
+            step, path = files[round(frac * (len(files) - 1))]
+            pos = np.asarray(read_npz(path)["positions"], dtype=float)
+            stages[frac].append(pair_angles(pos, touching_pairs(pos, d, lx, DEFAULT_DELTA), lx))
+            steps[frac].append(int(step))
+    rows = []
+    for frac, angles in stages.items():
+        h = mean_histogram(angles, bins=36)
+        rows.append(
+            {
+                "fraction": frac,
+                "mean_step": float(np.mean(steps[frac])),
+                "pairs": float(h.total_pairs.mean()),
+                "peaks": [float(a) for a in histogram_peaks(h).angles],
+                "in_flat_range": float(range_flatness(h, *flat_range).fraction)
+                if h.total_pairs.sum() > 0
+                else float("nan"),
+            }
+        )
+    return rows
+
+
+def _history_sentence(history: dict) -> str | None:
+    """Whether each figure porosity's highest peak stays put while the pattern forms."""
+    steady, moving = [], []
+    for phi, rows in history.items():
+        mains = [r["peaks"][0] for r in rows if r["peaks"] and r["pairs"] > 0]
+        if len(mains) < 2:
+            continue
+        if max(mains) - min(mains) <= 5.0:
+            steady.append(f"{np.mean(mains):.0f}° at φ = {phi:.2f}")
+        else:
+            moving.append(f"at φ = {phi:.2f} from {mains[0]:.0f}° to {mains[-1]:.0f}°")
+    text = []
+    if steady:
+        text.append(
+            "While the pattern forms (10 % of the run to its end, table above) the highest "
+            "peak stays at " + ", ".join(steady) + "."
+        )
+    if moving:
+        text.append("It moves " + "; ".join(moving) + ".")
+    return " ".join(text) or None
 
 
 def _md_table(header: list[str], rows: list[list]) -> str:
@@ -493,6 +555,7 @@ def build_report(
     # 2. analysis -----------------------------------------------------------------------------
     from porenet.analysis import DEFAULT_DELTA
 
+    ((flat_lo, flat_hi),) = PAPER["flat_range"].values()  # the range the paper calls flat
     hist, peaks, interior_peaks, hist_in = {}, {}, {}, {}
     peak_err, interior_peak_err, flatness = {}, {}, {}
     lx_of = {}
@@ -510,11 +573,17 @@ def build_report(
         peak_err[phi] = peak_uncertainty(hist[phi], fold=True).rms
         interior_peak_err[phi] = peak_uncertainty(hist_in[phi], fold=True).rms
         # over the range the paper calls flat at 0.80; at the other porosities for comparison
-        ((flat_lo, flat_hi),) = PAPER["flat_range"].values()
         flatness[phi] = {
             "all": range_flatness(hist[phi], flat_lo, flat_hi),
             "interior": range_flatness(hist_in[phi], flat_lo, flat_hi),
         }
+    history = {
+        phi: histogram_history(
+            [run_folder(main_runs, phi, s) for s in seeds], d, lx_of[phi], (flat_lo, flat_hi)
+        )
+        for phi in preset.figure_porosities
+    }
+    history = {phi: rows for phi, rows in history.items() if rows}
     kstats = _porosity_stats(config, main_runs, preset.porosities, seeds)
     phis = np.array(preset.porosities)
     kmean = np.array([kstats[p]["kappa_ratio_mean"] for p in preset.porosities])
@@ -664,6 +733,7 @@ def build_report(
         },
         "flatness": {str(p): {k: asdict(f) for k, f in v.items()} for p, v in flatness.items()},
         "run_commits": run_commits(runs),
+        "histogram_history": {str(p): rows for p, rows in history.items()},
         "sensitivity_steps": {str(p): v for p, v in sens_steps.items()},
         "sensitivity_not_run": sens_not_run,
         "config": config.to_dict(),
@@ -713,6 +783,7 @@ def build_report(
                 run_commits=numbers["run_commits"],
                 sens_steps=sens_steps,
                 sens_not_run=sens_not_run,
+                history=history,
             )
         ),
     )
@@ -745,6 +816,7 @@ class ReportData:
     run_commits: dict
     sens_steps: dict
     sens_not_run: list
+    history: dict
 
 
 def _markdown(r: ReportData) -> str:
@@ -844,6 +916,39 @@ def _markdown(r: ReportData) -> str:
         "Peaks are listed highest first. " + _peak_discussion(peaks, interior_peaks),
         "",
     ]
+    if r.history:
+        lo, hi = next(iter(PAPER["flat_range"].values()))
+        lines += [
+            "How the histograms form (from the runs' snapshots, every "
+            f"{preset.snapshot_every} steps; a stage is a share of each run's snapshots):",
+            "",
+            _md_table(
+                [
+                    "φ",
+                    "stage",
+                    "mean step",
+                    "touching pairs",
+                    "peaks (folded)",
+                    f"share of pairs in {lo:.0f}°–{hi:.0f}°",
+                ],
+                [
+                    [
+                        f"{phi:.2f}",
+                        f"{100 * row['fraction']:.0f} %",
+                        f"{row['mean_step']:.0f}",
+                        f"{row['pairs']:.0f}",
+                        ", ".join(f"{a:.0f}°" for a in row["peaks"]) or "none",
+                        f"{100 * row['in_flat_range']:.0f} %",
+                    ]
+                    for phi, rows in r.history.items()
+                    for row in rows
+                ],
+            ),
+            "",
+        ]
+        sentence = _history_sentence(r.history)
+        if sentence:
+            lines += [sentence, ""]
     lines += [
         "## Macroscopic permeability vs porosity (paper Fig. 8, `kappa_p`)",
         "",
@@ -1153,6 +1258,22 @@ def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -
             "(docs/contact_rules.md) shows at larger grids that sliding never reaches a "
             "steady state and packs the layer into hexagonal patches."
         )
+        phi0 = preset.sensitivity_porosities[0]
+        slide_angles = [float(a) for a in re.findall(r"(\d+)°", str(rule[1]))]
+        if (
+            abs(phi0 - 0.71) < 1e-6
+            and _peak_agreement(phi0, peaks[phi0]) is False
+            and any(abs(a - 60.0) <= 10.0 for a in slide_angles)
+        ):
+            parts.append(
+                "The paper's 60° at φ = 0.71 appears in our runs under frictionless sliding "
+                f"(peaks {rule[1]}), not under the stop rule (peaks {ref[1]}): with the stop "
+                "rule a grain halts where it meets the grain ahead of it, so contacts form "
+                "along the direction of motion and chains line up with the flow (90°); grains "
+                "that slide off each other settle at 60°, the close-packed direction. The paper "
+                "states the stop rule but not how a contact that is not head-on resolves; one "
+                "reading consistent with our data is that its grains partly slid."
+            )
     parts.append(
         "Steady state: the displacement criterion (largest displacement relative to the "
         "centre of mass over the window below the tolerance) ends a run; the column 'κ change "
