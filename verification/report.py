@@ -669,9 +669,18 @@ def build_report(
         base_folders = [run_folder(main_runs, phi, s) for s in sens_seeds]
         sens_steps[phi] = {"reference": _mean_steady_steps(base_folders)}
         rows = [_sens_row("reference", base_folders, d, lx_of[phi])]
-        # cheapest first, so that a page made within a time budget has the most cases: the
-        # slide rule (DESIGN §3.7's comparison case; it never settles) runs to its own stated
-        # cap, the Δt case takes twice the steps
+        # a page made within a time budget has the first cases: the parameters first, then
+        # the modelling choices (DESIGN §3.7–3.8); the slide rule (it never settles) runs to its
+        # own stated cap with slower steps, the Δt case takes twice the steps: they go last
+        rows.append(sens_case(phi, "pressure_x10", {"flow.pressure_drop": 10 * dp}))
+        rows.append(sens_case(phi, "pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
+        rows.append(
+            sens_case(phi, "reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
+        )
+        if config.dynamics.contact_rule == "stop" and config.dynamics.line_push == "along_flow":
+            rows.append(sens_case(phi, "line_push_project", {"dynamics.line_push": "project"}))
+        if alt_curve.is_file():
+            rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
         if config.dynamics.contact_rule == "stop":
             rows.append(
                 sens_case(
@@ -683,15 +692,6 @@ def build_report(
                     },
                 )
             )
-        rows.append(sens_case(phi, "pressure_x10", {"flow.pressure_drop": 10 * dp}))
-        rows.append(sens_case(phi, "pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
-        rows.append(
-            sens_case(phi, "reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
-        )
-        if config.dynamics.contact_rule == "stop" and config.dynamics.line_push == "along_flow":
-            rows.append(sens_case(phi, "line_push_project", {"dynamics.line_push": "project"}))
-        if alt_curve.is_file():
-            rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
         rows.append(
             sens_case(
                 phi,
