@@ -197,7 +197,10 @@ def _history_sentence(history: dict) -> str | None:
     """Whether each figure porosity's highest peak stays put while the pattern forms."""
     steady, moving = [], []
     for phi, rows in history.items():
-        mains = [r["peaks"][0] for r in rows if r["peaks"] and r["pairs"] > 0]
+        # stages with a quarter of the final pairs at least (the first snapshot of a short run
+        # can be the initial lattice, with no contacts)
+        final = rows[-1]["pairs"]
+        mains = [r["peaks"][0] for r in rows if r["peaks"] and r["pairs"] >= 0.25 * final]
         if len(mains) < 2:
             continue
         if max(mains) - min(mains) <= 5.0:
@@ -207,8 +210,8 @@ def _history_sentence(history: dict) -> str | None:
     text = []
     if steady:
         text.append(
-            "While the pattern forms (10 % of the run to its end, table above) the highest "
-            "peak stays at " + ", ".join(steady) + "."
+            "While the pattern forms (from the first stage with a quarter of the final pairs "
+            "to the end, table above) the highest peak stays at " + ", ".join(steady) + "."
         )
     if moving:
         text.append("It moves " + "; ".join(moving) + ".")
@@ -1110,7 +1113,12 @@ def _markdown(r: ReportData) -> str:
                 ["commit (analysis and this page)", prov["commit"]],
                 [
                     "commits of the runs (run folders)",
-                    ", ".join(f"{c[:12]} ({n})" for c, n in r.run_commits.items()) or "—",
+                    ", ".join(
+                        f"{c[:12]}{' (uncommitted changes)' if c.endswith('-dirty') else ''}: "
+                        f"{n} runs"
+                        for c, n in r.run_commits.items()
+                    )
+                    or "—",
                 ],
                 *[[k, v] for k, v in prov["versions"].items()],
                 ["curve provisional", curve.provisional],
@@ -1118,7 +1126,14 @@ def _markdown(r: ReportData) -> str:
             ],
         ),
         "",
-        "The resolved configuration of each run is `config.toml` in its run folder "
+        (
+            "Each run folder's `provenance.json` records the repository's commit when the run "
+            "began (with a flag for uncommitted changes); with several commits listed, `git "
+            "diff` between them shows what changed. "
+            if len(r.run_commits) > 1
+            else ""
+        )
+        + "The resolved configuration of each run is `config.toml` in its run folder "
         f"(`out/report/{preset.name}/`); `numbers.json` beside this page holds every number shown.",
     ]
     return "\n".join(lines) + "\n"
