@@ -395,9 +395,9 @@ def pcg(
     L itself, or lagged), of any size nf: when the system has n ≠ nf unknowns (pores added or
     removed at the lines since the factorisation, ids kept), it is applied to the first
     min(n, nf) unknowns (see :func:`cholesky_solve`) and unknowns nf … n − 1 are scaled by
-    1/diag — a block-diagonal SPD preconditioner. Stops when the recursively updated residual ‖r‖₂ ≤ ``atol`` (also
-    checked before the first iteration) or after ``max_it`` iterations. Workspace r, z,
-    pvec, q, y (n). Returns (iterations, ‖r‖₂, status): status 1 converged, 0 iteration cap,
+    1/diag — a block-diagonal SPD preconditioner. Stops when the recursively updated residual
+    ‖r‖₂ ≤ ``atol`` (also checked before the first iteration) or after ``max_it`` iterations.
+    Workspace r, z, pvec, q (n) and y (nf). Returns (iterations, ‖r‖₂, status): status 1 converged, 0 iteration cap,
     −1 breakdown (pᵀLp ≤ 0 or a non-finite value: not SPD).
     """
     n = b.shape[0]

@@ -414,13 +414,14 @@ class _LaggedCholeskyCG:
         if self.lp.size != n + 1:
             self._allocate_factor(n)
         if self.perm is None:
-            self._order()
-        elif self.perm.size != n:
-            # pores gained or lost at the lines since the ordering: drop the lost ids and
-            # eliminate the new ones last (the fill check below reorders if that costs much)
-            old = self.perm
-            self.perm = np.concatenate([old[old < n], np.arange(old.size, n, dtype=np.int64)])
-        self.pinv[self.perm] = np.arange(n)  # (pinv is reallocated with the system)
+            self._order()  # (sets pinv)
+        else:
+            if self.perm.size != n:
+                # pores gained or lost at the lines since the ordering: drop the lost ids and
+                # eliminate the new ones last (the fill check below reorders if that costs much)
+                old = self.perm
+                self.perm = np.concatenate([old[old < n], np.arange(old.size, n, dtype=np.int64)])
+            self.pinv[self.perm] = np.arange(n)  # pinv is reallocated with the system
         self._permute()
         if not self.symbolic_valid:
             lnz, flops = _k.symbolic_cholesky(

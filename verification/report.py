@@ -142,16 +142,19 @@ def _angles_for(
 ) -> list[np.ndarray]:
     """Pair angles of the final states; with ``interior_ly`` only pairs whose two centres lie
     more than 2d from both lines (0 and interior_ly), to separate the rows held by the lines."""
-    out = []
-    for f in folders:
-        pos = _final_positions(f)
-        pairs = touching_pairs(pos, d, lx, delta)
-        if interior_ly is not None and len(pairs):
-            y = pos[:, 1]
-            inside = (y > 2 * d) & (y < interior_ly - 2 * d)
-            pairs = pairs[inside[pairs[:, 0]] & inside[pairs[:, 1]]]
-        out.append(pair_angles(pos, pairs, lx))
-    return out
+    return [_touching_angles(_final_positions(f), d, lx, delta, interior_ly) for f in folders]
+
+
+def _touching_angles(
+    pos: np.ndarray, d: float, lx: float, delta: float, interior_ly: float | None = None
+) -> np.ndarray:
+    """Angles of the touching pairs of one state (``interior_ly``: see :func:`_angles_for`)."""
+    pairs = touching_pairs(pos, d, lx, delta)
+    if interior_ly is not None and len(pairs):
+        y = pos[:, 1]
+        inside = (y > 2 * d) & (y < interior_ly - 2 * d)
+        pairs = pairs[inside[pairs[:, 0]] & inside[pairs[:, 1]]]
+    return pair_angles(pos, pairs, lx)
 
 
 #: stages of a run (fractions of its snapshots) at which the report shows the histograms forming
@@ -174,7 +177,7 @@ def histogram_history(folders: list[Path], d: float, lx: float, flat_range) -> l
         for frac in HISTORY_FRACTIONS:
             step, path = files[round(frac * (len(files) - 1))]
             pos = np.asarray(read_npz(path)["positions"], dtype=float)
-            stages[frac].append(pair_angles(pos, touching_pairs(pos, d, lx, DEFAULT_DELTA), lx))
+            stages[frac].append(_touching_angles(pos, d, lx, DEFAULT_DELTA))
             steps[frac].append(int(step))
     rows = []
     for frac, angles in stages.items():
