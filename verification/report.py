@@ -74,8 +74,9 @@ class Preset:
     figure_porosities: tuple[float, ...] = (0.57, 0.71, 0.80)
     sensitivity_porosities: tuple[float, ...] = (0.71,)
     sensitivity_realizations: int = 2
-    #: step cap of the slide-rule comparison (it never reaches a steady state)
-    slide_max_steps: int = 20000
+    #: step cap of the two cases that resolve contacts by the frictionless projection (the slide
+    #: rule, the ``project`` push-back): their grains keep sliding, so they never become steady
+    frictionless_max_steps: int = 20000
     deltas: tuple[float, ...] = (0.001, 0.01, 0.03, 0.1)
     #: snapshots for the animations (run.snapshot_every)
     snapshot_every: int = 0
@@ -99,7 +100,7 @@ PRESETS = {
         realizations=2,
         porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
         max_steps=4000,
-        slide_max_steps=2000,
+        frictionless_max_steps=2000,
         snapshot_every=100,
     ),
     # the paper's grid and realizations, nine porosities over its range, every run to its
@@ -122,7 +123,7 @@ PRESETS = {
         porosities=(0.57, 0.71, 0.80),
         max_steps=30,
         sensitivity_realizations=1,
-        slide_max_steps=30,
+        frictionless_max_steps=30,
         snapshot_every=10,
         deltas=(0.01, 0.1),
     ),
@@ -283,12 +284,20 @@ def _sens_row(label: str, folders: list[Path], d: float, lx: float) -> list:
     pk = histogram_peaks(mean_histogram(_angles_for(folders, d, lx, DEFAULT_DELTA), bins=36))
     sums = [_summary(f) for f in folders]
     steady = sum(s["status"] == "steady" for s in sums)
+    runs = f"{steady}/{len(sums)} (steps {', '.join(str(s['steps']) for s in sums)})"
+    if steady < len(sums):
+        # how far from steady the unsettled runs stopped (the steady-state measure, DESIGN §3.9)
+        moved = [s.get("steady_measure_over_d") for s in sums if s["status"] != "steady"]
+        runs += "; at the end a grain still moved " + ", ".join(
+            "?" if m is None else f"{m:.2g} d" for m in moved
+        )
+        runs += " per window"
     return [
         label,
         ", ".join(f"{a:.0f}°" for a in pk.angles[:3]),
         float(np.mean([s["kappa_over_kappa0"] for s in sums])),
         float(np.mean([s["touching_pairs"] for s in sums])),
-        f"{steady}/{len(sums)} (steps {', '.join(str(s['steps']) for s in sums)})",
+        runs,
     ]
 
 
@@ -683,8 +692,15 @@ def build_report(
         rows.append(
             sens_case(phi, "reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
         )
+        frictionless_cap = min(preset.max_steps, preset.frictionless_max_steps)
         if config.dynamics.contact_rule == "stop" and config.dynamics.line_push == "along_flow":
-            rows.append(sens_case(phi, "line_push_project", {"dynamics.line_push": "project"}))
+            rows.append(
+                sens_case(
+                    phi,
+                    "line_push_project",
+                    {"dynamics.line_push": "project", "run.max_steps": frictionless_cap},
+                )
+            )
         if alt_curve.is_file():
             rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
         if config.dynamics.contact_rule == "stop":
@@ -694,7 +710,7 @@ def build_report(
                     "contact_rule_slide",
                     {
                         "dynamics.contact_rule": "slide",
-                        "run.max_steps": min(preset.max_steps, preset.slide_max_steps),
+                        "run.max_steps": frictionless_cap,
                     },
                 )
             )
@@ -1068,10 +1084,16 @@ def _markdown(r: ReportData) -> str:
             "",
         ]
     lines += [
-        f"`contact_rule_slide` runs to at most {min(preset.max_steps, preset.slide_max_steps)} "
-        "steps: frictionless sliding never met the steady-state criterion in the contact-rule "
-        "study (docs/contact_rules.md). `line_push_project` resolves the grains the inlet "
-        "overtakes by the frictionless projection instead of pushing them along the flow.",
+        "`contact_rule_slide` resolves every contact by the frictionless projection; "
+        "`line_push_project` resolves so the grains the inlet overtakes instead of pushing them "
+        "along the flow (in a jammed layer nearly every grain hangs in a chain from the inlet, "
+        "docs/dynamics.md §3b). Both let touching grains slide past each other, and neither met "
+        "the steady-state criterion (docs/contact_rules.md, docs/dynamics.md §3b), so both run "
+        "to at most "
+        f"{min(preset.max_steps, preset.frictionless_max_steps)} steps; the last column gives "
+        f"the net displacement of the fastest grain over the last steady-state window "
+        f"({config.run.steady_window} steps) when they stop (steady: below "
+        f"{config.run.steady_tol:g} d).",
         "",
         "Cases: `dt_halved` halves the adaptive step bound (largest displacement per step) and "
         "doubles the step cap and the steady-state window, so the same physical time is covered; "
