@@ -10,7 +10,8 @@ full re-triangulation path as the baseline at the smallest size. ``--profile``: 
 both rules, in the free phase (the first ``--steps`` steps from the lattice, φ = 0.71) and
 in the jammed phase (from ``benchmarks/data/jammed_40x40_phi057.npz``: a φ = 0.57 layer after
 5000 stop-rule steps) and in the late phase of a φ = 0.80 run (``late_40x40_phi080.npz``, also
-on the full re-triangulation path as a baseline), with the split per step (triangulation, throats, pressure, drag,
+on the full re-triangulation path as a baseline; free and late phases also with the previous
+pressure-refresh rule, ``refresh = "previous"``), with the split per step (triangulation, throats, pressure, drag,
 contacts, bookkeeping) and the contact step alone (one step's inputs replayed, so the
 rest of the step does not evict its data from the caches). Tables are printed and stored in benchmarks/results/*.json.
 """
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from porenet.flow import _LaggedCholeskyCG
 from porenet.io import git_commit, versions, write_npz_atomic
 from porenet.params import SimulationConfig
 from porenet.simulation import NetworkState, Simulation
@@ -143,24 +145,33 @@ def profile(steps: int) -> list[dict]:
     rule on the full re-triangulation path, which is what every step of such a layer cost
     before the incremental path accepted edges longer than lx/4 (the baseline of that fix)."""
     rows = []
-    cases = [("free", r, "incremental") for r in ("stop", "slide")]
-    cases += [("jammed", r, "incremental") for r in ("stop", "slide")]
+    # refresh "previous": the refresh rule before the first lagged solve was predicted
+    # (_LaggedCholeskyCG.EXPLORE_AFTER = 0), the baseline of that change
+    cases = [("free", r, "incremental", "predicted") for r in ("stop", "slide")]
+    cases += [("free", "stop", "incremental", "previous")]
+    cases += [("jammed", r, "incremental", "predicted") for r in ("stop", "slide")]
     cases += [
-        ("late", "stop", "incremental"),
-        ("late", "stop", "full"),
-        ("late", "slide", "incremental"),
+        ("late", "stop", "incremental", "predicted"),
+        ("late", "stop", "incremental", "previous"),
+        ("late", "stop", "full", "predicted"),
+        ("late", "slide", "incremental", "predicted"),
     ]
-    for phase, rule, path in cases:
-        if phase == "free":
-            sim = Simulation(config(40, 0.71, rule))
-        else:
-            sim = jammed_simulation(rule, JAMMED if phase == "jammed" else LATE, path)
-        r = measure(sim, steps if phase == "free" else max(50, steps // 5))
-        r.update(phase=phase, rule=rule, side=40, path=path)
+    explore = _LaggedCholeskyCG.EXPLORE_AFTER
+    for phase, rule, path, refresh in cases:
+        _LaggedCholeskyCG.EXPLORE_AFTER = explore if refresh == "predicted" else 0
+        try:
+            if phase == "free":
+                sim = Simulation(config(40, 0.71, rule))
+            else:
+                sim = jammed_simulation(rule, JAMMED if phase == "jammed" else LATE, path)
+            r = measure(sim, steps if phase == "free" else max(50, steps // 5))
+        finally:
+            _LaggedCholeskyCG.EXPLORE_AFTER = explore
+        r.update(phase=phase, rule=rule, side=40, path=path, refresh=refresh)
         r["contact_step_alone_ms"] = contact_step_alone(sim, 500 if rule == "stop" else 20)
         rows.append(r)
         print(
-            _line(f"40x40 {phase} {rule} {path}", r)
+            _line(f"40x40 {phase} {rule} {path}" + (" prev" if refresh == "previous" else ""), r)
             + f"; contact step alone {r['contact_step_alone_ms']:.3f} ms; per step: "
             + ", ".join(f"{k} {v:.2f}" for k, v in r["solver"].items())
             + f", fallbacks {r['fallbacks_per_step']:.2f}",

@@ -304,11 +304,21 @@ class _LaggedCholeskyCG:
     Refresh by measured need, in deterministic work units (multiply-adds, not seconds, so a
     run is reproducible): a factorisation costs F = Σ_j c_j² + 8·nnz(L) (numeric plus
     symbolic), a CG iteration I = 2·nnz(L) + 2m + 6n. The factor is rebuilt before the next
-    solve when the last solve's iterations cost more than the average cost per solve since the
+    solve when that solve is predicted to cost more than the average cost per solve since the
     last refresh (the classic rule that minimises the mean cost of a refresh cycle), when a
     solve needed more than ``refresh_iterations``, or at once when CG with the lagged factor
     broke down or hit its short cap.
+
+    The prediction is the last solve's cost, except right after a refresh: that solve had the
+    exact factor (about one iteration) and says nothing about the first lagged one, which can
+    cost far more (edge flips every step change a few dozen conductances by O(1): 40–48
+    iterations at φ = 0.80 against 1 after a refresh). There the prediction is the cost of the
+    first lagged solve last measured, so when refreshing every step is cheapest the cycle has
+    length one; every ``EXPLORE_AFTER`` such cycles one lagged solve is taken again to re-measure.
     """
+
+    #: cycles of length one (refresh before every solve) before one lagged solve is measured again
+    EXPLORE_AFTER = 16
 
     def __init__(self, n: int, e: int) -> None:
         self._allocate_system(n, e)
@@ -328,6 +338,8 @@ class _LaggedCholeskyCG:
         self.iteration_cost = 0.0
         self.cycle_cost = 0.0
         self.cycle_solves = 0
+        self.first_lagged_cost: float | None = None  # work of the last measured 2nd solve
+        self.short_cycles = 0  # cycles of length one since it was measured
 
     def _allocate_system(self, n: int, e: int) -> None:
         """Buffers of the system: n pores, e throats."""
@@ -459,6 +471,10 @@ class _LaggedCholeskyCG:
             )
         _k.inverse_diagonal(self.lp, self.lx, self.dinv)
         self.factored = True
+        self.start_cycle()
+
+    def start_cycle(self) -> None:
+        """A refresh cycle begins (the factor was just rebuilt): its cost so far is F."""
         self.cycle_cost = self.factor_cost
         self.cycle_solves = 0
 
@@ -521,7 +537,17 @@ class _LaggedCholeskyCG:
         self.cycle_solves += 1
         marginal = its * self.iteration_cost
         self.cycle_cost += marginal
-        return its > refresh_iterations or marginal > self.cycle_cost / self.cycle_solves
+        predicted = marginal
+        if self.cycle_solves == 2:
+            self.first_lagged_cost = marginal
+            self.short_cycles = 0
+        elif self.cycle_solves == 1 and self.first_lagged_cost is not None:
+            if self.short_cycles < self.EXPLORE_AFTER:
+                predicted = max(marginal, self.first_lagged_cost)
+        want = its > refresh_iterations or predicted > self.cycle_cost / self.cycle_solves
+        if want and self.cycle_solves == 1:
+            self.short_cycles += 1
+        return want
 
 
 def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:

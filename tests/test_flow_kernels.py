@@ -13,7 +13,14 @@ from scipy.sparse.csgraph import connected_components
 from porenet import _flow_kernels as k
 from porenet.curve import PermeabilityCurve
 from porenet.errors import SolverError
-from porenet.flow import INLET, OUTLET, PressureSolver, _Structure, throat_conductance
+from porenet.flow import (
+    INLET,
+    OUTLET,
+    PressureSolver,
+    _LaggedCholeskyCG,
+    _Structure,
+    throat_conductance,
+)
 from porenet.throats import _build_throats_numpy, build_throats
 
 try:
@@ -399,3 +406,48 @@ def test_compiled_solver_detects_pores_cut_off_by_a_change(run_sequence):
     # the solver recovers on the next valid network
     ok = s.solve(th, g, n, 1000.0, 0.0, sim.lx, sim.ly, sim.diameter, 1e-3)
     assert ok.rel_residual <= 1e-12
+
+
+def _refresh_cycles(cs: _LaggedCholeskyCG, iterations, solves: int) -> list[int]:
+    """Lengths of the refresh cycles that ``want_refresh`` makes when the k-th solve after a
+    refresh takes ``iterations(k)`` CG iterations (k = 1: with the exact factor)."""
+    cycles, k = [], 0
+    cs.start_cycle()
+    for _ in range(solves):
+        k += 1
+        if cs.want_refresh(iterations(k), refresh_iterations=10**6):
+            cycles.append(k)
+            cs.start_cycle()
+            k = 0
+    return cycles
+
+
+@pytest.mark.parametrize("explore", [16, 0])
+def test_refresh_rule_refreshes_every_step_when_lagged_solves_cost_more_than_a_factor(explore):
+    """The φ = 0.80 pattern: edge flips every step, 1 iteration with the exact factor, 45 with
+    a factor one step old, a factorisation worth 16 iterations. Refreshing before every solve
+    is cheapest (17 against 31 iterations' worth per step); the rule does it, re-measuring the
+    lagged solve every EXPLORE_AFTER cycles. EXPLORE_AFTER = 0 is the previous rule (the last
+    solve predicts the next), which cannot see this and alternates."""
+    cs = _LaggedCholeskyCG(4, 4)
+    cs.factor_cost, cs.iteration_cost = 16.0, 1.0
+    cs.EXPLORE_AFTER = explore
+    cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else 45, 400)
+    if explore:
+        assert cycles[:2] == [2, 1]  # the first lagged solve is measured once
+        pattern = [1] * explore + [2]
+        assert cycles[1 : 1 + 3 * len(pattern)] == pattern * 3
+        work = (16 + 1) * explore + (16 + 1 + 45)
+        assert work / (explore + 2) < 0.6 * (16 + 1 + 45) / 2  # beats the previous rule
+    else:
+        assert set(cycles) == {2}
+
+
+def test_refresh_rule_keeps_the_factor_while_lagged_solves_are_cheap():
+    """Free-phase pattern: the lagged factor degrades slowly (2 + k iterations at the k-th
+    solve): long cycles, the optimum of (F + Σ its)/K, not a refresh every step."""
+    cs = _LaggedCholeskyCG(4, 4)
+    cs.factor_cost, cs.iteration_cost = 40.0, 1.0
+    cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else 2 + k, 400)
+    # (40 + 1 + Σ_{k=2..K} (2 + k))/K is least near K = 9
+    assert min(cycles[1:]) >= 7 and max(cycles) <= 11
