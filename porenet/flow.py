@@ -551,10 +551,12 @@ class _LaggedCholeskyCG:
 
 
 def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
-    """A fill-reducing elimination order of the pore graph: PETSc's quotient minimum degree
-    (the least fill of PETSc's orderings on these planar graphs: 40 k factor entries at
-    3 120 pores against 46 k for nested dissection, 133 k for reverse Cuthill–McKee);
-    scipy's reverse Cuthill–McKee if petsc4py is missing."""
+    """A fill-reducing elimination order of the pore graph: approximate minimum degree
+    (PETSc's ``amd``, from SuiteSparse) where PETSc has it, else PETSc's quotient minimum
+    degree; scipy's reverse Cuthill–McKee if petsc4py is missing. On these planar graphs
+    (3 120 pores, 40×40 grains) AMD gives 36.6 k factor entries and Σc² = 1.07 M against
+    40.2 k and 1.39 M for QMD, 47.6 k and 1.92 M for nested dissection, 133 k and 6.2 M for
+    reverse Cuthill–McKee (docs/flow.md)."""
     graph = sp.coo_matrix(
         (np.ones(2 * ia.size + n), (np.r_[ia, ib, np.arange(n)], np.r_[ib, ia, np.arange(n)])),
         shape=(n, n),
@@ -575,7 +577,10 @@ def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarra
     )
     mat.assemble()
     try:
-        rperm, cperm = mat.getOrdering("qmd")
+        try:
+            rperm, cperm = mat.getOrdering("amd")
+        except PETSc.Error:  # a PETSc built without SuiteSparse
+            rperm, cperm = mat.getOrdering("qmd")
         perm = np.array(rperm.getIndices(), dtype=np.int64)
         rperm.destroy()
         cperm.destroy()

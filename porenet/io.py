@@ -200,13 +200,24 @@ def versions() -> dict[str, str]:
     return out
 
 
+#: the commit of the code this process loaded (at import: a run records the code it runs,
+#: not the HEAD that a later checkout or commit made while a long sweep was going on)
+LOADED_COMMIT = git_commit()
+
+
 def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What a run folder records about the code and machine: ``commit`` is the code this
+    process loaded (:data:`LOADED_COMMIT`, ``-dirty`` if uncommitted changes were in the tree
+    then); ``head_at_start``, only when it differs, the checkout's HEAD when the run began."""
+    head = git_commit()
     data = {
-        "commit": git_commit(),
+        "commit": LOADED_COMMIT,
         "versions": versions(),
         "argv": sys.argv,
         "platform": platform.platform(),
     }
+    if head != LOADED_COMMIT:
+        data["head_at_start"] = head
     if extra:
         data.update(extra)
     return data

@@ -58,6 +58,7 @@ from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
+from numba import njit
 from scipy.spatial import Delaunay
 
 from porenet.errors import InputError
@@ -709,7 +710,57 @@ def _quad_tests(
     px: np.ndarray, y: np.ndarray, inc: _IncState
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-circle determinant (< 0: vertex 3 inside the circle of the counter-clockwise
-    vertices 0, 1, 2) and the orientations of (0, 1, 2) and of (1, 0, 3), for every quad."""
+    vertices 0, 1, 2) and the orientations of (0, 1, 2) and of (1, 0, 3), for every quad.
+    Compiled (:func:`_quad_kernel`, one fused pass; run every step on every quad)."""
+    e = inc.qidx.shape[1]
+    det, o0, o1 = np.empty(e), np.empty(e), np.empty(e)
+    _quad_kernel(
+        np.ascontiguousarray(px, dtype=np.float64),
+        np.ascontiguousarray(y, dtype=np.float64),
+        inc.syn_x, inc.syn_y, inc.msrc, inc.m2l, inc.qidx, inc.off, det, o0, o1,
+    )  # fmt: skip
+    return det, o0, o1
+
+
+@njit(cache=True)
+def _quad_kernel(px, y, syn_x, syn_y, msrc, m2l, qidx, off, det, o0, o1):  # pragma: no cover
+    """:func:`_quad_tests_reference` in one loop. Vertex ids index the extended vertex list
+    [grains, synthetic vertices, mirror images of hull grains across their line]."""
+    n = px.shape[0]
+    ns = syn_x.shape[0]
+    ve = np.empty(4)
+    vy = np.empty(4)
+    for t in range(qidx.shape[1]):
+        for k in range(4):
+            i = qidx[k, t]
+            if i < n:
+                ve[k] = px[i]
+                vy[k] = y[i]
+            elif i < n + ns:
+                ve[k] = syn_x[i - n]
+                vy[k] = syn_y[i - n]
+            else:
+                j = i - n - ns
+                ve[k] = px[msrc[j]]
+                vy[k] = m2l[j] - y[msrc[j]]
+        bx = ve[1] - ve[0] + off[0, t]
+        cx = ve[2] - ve[0] + off[1, t]
+        dx = ve[3] - ve[0] + off[2, t]
+        by = vy[1] - vy[0]
+        cy = vy[2] - vy[0]
+        dy = vy[3] - vy[0]
+        a0 = bx * cy - by * cx
+        a1 = dx * by - dy * bx
+        e2 = cx * dy - cy * dx
+        det[t] = (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * a1 + (dx * dx + dy * dy) * a0
+        o0[t] = a0
+        o1[t] = a1
+
+
+def _quad_tests_reference(
+    px: np.ndarray, y: np.ndarray, inc: _IncState
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-numpy statement of :func:`_quad_tests` (the reference of its kernel)."""
     pxe = np.concatenate((px, inc.syn_x, px[inc.msrc]))
     ye = np.concatenate((y, inc.syn_y, inc.m2l - y[inc.msrc]))
     qa, qb, qc, qd = inc.qidx

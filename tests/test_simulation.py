@@ -107,6 +107,17 @@ def test_run_folder_holds_what_reproduces_it(tmp_path):
     assert final["box"].shape == (2,)
     prov = json.loads((tmp_path / "r" / "provenance.json").read_text())
     assert prov["seed"] == 3 and "versions" in prov
+    assert "head_at_start" not in prov  # nothing was committed since this process loaded
+
+
+def test_provenance_records_the_loaded_code_not_a_later_head(monkeypatch):
+    """A commit made while a sweep runs does not change what its runs record as their code."""
+    import porenet.io as io
+
+    monkeypatch.setattr(io, "git_commit", lambda start=None: "0123abc-later")
+    prov = io.provenance({"seed": 1})
+    assert prov["commit"] == io.LOADED_COMMIT != "0123abc-later"
+    assert prov["head_at_start"] == "0123abc-later" and prov["seed"] == 1
 
 
 def test_cli_network_json(capsys):

@@ -490,3 +490,29 @@ def test_voids_bridged_by_long_edges_keep_the_incremental_path():
         assert edge_key(tri) == edge_key(ref), f"step {step}"
     assert changes > 20 and not FALLBACK_COUNTS
     check_invariants(tri, pos)
+
+
+@pytest.mark.parametrize("case", ["lattice", "long_edges"])
+def test_quad_kernel_equals_the_numpy_reference(case):
+    """The compiled in-circle and orientation tests of every quad (interior, hull, mirror and
+    synthetic vertices) against their plain-numpy statement, bit for bit."""
+    from porenet.triangulation import _quad_tests, _quad_tests_reference
+
+    if case == "lattice":
+        pos, lx, ly = rrn(12, 12, seed=4)
+        y_in, y_out = ly, 0.0
+        tri = triangulate(pos, lx, y_in, y_out)
+    else:
+        data = np.load(Path(__file__).parent / "data" / "long_edges_40x40_phi080.npz")
+        pos, lx = data["positions"].copy(), float(data["lx"])
+        tri = triangulate(pos, lx, float(data["y_in"]), float(data["y_out"]))
+    tri, _ = repair(tri, pos)  # the incremental cache exists
+    inc = tri._inc
+    assert inc is not None and inc.msrc.size > 0
+    rng = np.random.default_rng(2)
+    moved = pos + rng.normal(0.0, 0.05 * D, pos.shape)  # some quads fail, some invert
+    for p in (pos, moved):
+        got = _quad_tests(p[:, 0], p[:, 1], inc)
+        ref = _quad_tests_reference(p[:, 0], p[:, 1], inc)
+        for a, b in zip(got, ref, strict=True):
+            np.testing.assert_array_equal(a, b)
