@@ -84,6 +84,7 @@ def test_tiny_report_end_to_end(tmp_path):
     # (Δt, Δp ×2, reservoirs, step cap, l = 2w, slide, project)
     span = numbers["run_makespan"]
     assert span["runs"] == 3 * 2 + 8 and 0.0 < span["makespan_s"] < 600.0
+    assert 0.0 < span["busy_s"] <= span["makespan_s"] + 1.0 and span["busy_s"] <= span["run_s"]
     assert f"Computing its {span['runs']} runs" in text and "min wall time" in text
     # the comparison table: one row per statement of the paper, every row with a verdict
     quantities = [c["quantity"] for c in numbers["comparison"]]
@@ -203,3 +204,11 @@ def test_the_paper_preset_is_the_papers_set_up_run_to_steady_state():
     assert cfg.run.max_steps >= 140000  # the paper's longest run
     assert p.sensitivity_porosities == (0.71, 0.80) and p.sensitivity_realizations == 2
     assert (cfg.grains.diameter, cfg.grains.density, cfg.fluid.viscosity) == (30e-6, 2750.0, 1e-3)
+
+
+def test_union_length_counts_overlaps_once():
+    from verification.report import union_length
+
+    assert union_length([]) == 0.0
+    assert union_length([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0), (5.5, 5.7)]) == 4.0
+    assert union_length([(4.0, 5.0), (0.0, 10.0)]) == 10.0
