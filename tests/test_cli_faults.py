@@ -521,16 +521,21 @@ def test_checkpoints_without_a_stored_config_are_checked_by_geometry_and_seed(
     assert key in one_error_line(capsys.readouterr().err)
 
 
-@pytest.mark.slow  # failed once in CI (a third folder): the race is not diagnosed yet
 def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path):
     """Ctrl-C (SIGINT to the whole process group) during `porenet sweep --jobs 2`: the two
     running runs end interrupted and the runs waiting in the workers' queue never start (they
-    used to start after the interrupt and keep the workers computing)."""
+    used to start after the interrupt and keep the workers computing).
+
+    The runs must not end by themselves first: under the stop rule an 8×8 layer stops dead
+    (steady-state measure exactly 0) after 1400–4300 steps, a few seconds, so a tiny
+    ``steady_tol`` did not prevent it, and a queued run then started legitimately before the
+    interrupt (the third folder this test once found in CI). A steady-state window longer
+    than the step cap does: the measure stays undefined."""
     out = tmp_path / "s"
     proc = _cli(
         "sweep", "--grains", "8", "--set", "run.checkpoint_every=5", "--set",
-        "run.steady_tol=1e-12", "--porosity", "0.6,0.65,0.7", "--realizations", "2", "--jobs", "2",
-        "--max-steps", "100000", "--out", str(out), start_new_session=True,
+        "run.steady_window=1000000", "--porosity", "0.6,0.65,0.7", "--realizations", "2",
+        "--jobs", "2", "--max-steps", "100000", "--out", str(out), start_new_session=True,
     )  # fmt: skip
     t0 = time.monotonic()
     while len(list(out.glob("*/seed_*/checkpoint.npz"))) < 2:
