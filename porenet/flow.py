@@ -122,6 +122,46 @@ def throat_conductance(
     return w * diameter * kappa / (viscosity * ln)
 
 
+class ConductanceCache:
+    """:func:`throat_conductance` for one run's curve, recomputing only the throats whose width
+    or length changed (bitwise) since the previous call.
+
+    g is a pure function of (w, l), elementwise, so a throat whose w and l are bitwise those of
+    the same position in the previous call has bitwise the previous g, whatever throat sits
+    there now: the result is always identical to a fresh :func:`throat_conductance`. In a
+    jammed layer almost nothing moves (in the 40×40 benchmark state, 16 grains by round-off)
+    and the curve evaluation was half of the throat cost of a step; elsewhere every throat
+    changes and the check costs two comparisons per throat."""
+
+    def __init__(self, diameter: float, viscosity: float, curve: Any) -> None:
+        self.diameter = float(diameter)
+        self.viscosity = float(viscosity)
+        self.curve = curve
+        self._w: np.ndarray | None = None
+        self._l: np.ndarray | None = None
+        self._g: np.ndarray | None = None
+
+    def __call__(self, width: np.ndarray, length: np.ndarray) -> np.ndarray:
+        """g (m³/(Pa·s)) of the throats, read-only."""
+        w = np.asarray(width, dtype=float)
+        ln = np.asarray(length, dtype=float)
+        g = None
+        if self._g is not None and self._w.shape == w.shape and self._l.shape == ln.shape:
+            changed = np.flatnonzero((w != self._w) | (ln != self._l))
+            if changed.size <= w.size // 4:
+                g = self._g.copy()
+                if changed.size:
+                    g[changed] = self._conductance(w[changed], ln[changed])
+        if g is None:
+            g = self._conductance(w, ln)
+        g.setflags(write=False)  # returned and kept: a caller cannot corrupt the next call
+        self._w, self._l, self._g = w.copy(), ln.copy(), g
+        return g
+
+    def _conductance(self, w: np.ndarray, ln: np.ndarray) -> np.ndarray:
+        return throat_conductance(w, ln, self.diameter, self.viscosity, self.curve)
+
+
 # --------------------------------------------------------------------------------------------
 # results
 

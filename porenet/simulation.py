@@ -36,7 +36,7 @@ from porenet.contacts import NeighbourList, contact_step
 from porenet.curve import PermeabilityCurve
 from porenet.dynamics import SteadyStateMonitor, drag_step
 from porenet.errors import InputError, LayerTornError
-from porenet.flow import FlowSolution, PressureSolver, throat_conductance
+from porenet.flow import ConductanceCache, FlowSolution, PressureSolver
 from porenet.lattice import regularized_random_network
 from porenet.params import SimulationConfig
 from porenet.throats import Throats, build_throats
@@ -101,6 +101,7 @@ class Simulation:
         )
         self.series: dict[str, list[float]] = {k: [] for k in SERIES}
         self._solver = self._new_solver()
+        self._conductance = ConductanceCache(self.diameter, config.fluid.viscosity, self.curve)
         self.throats: Throats | None = None
         self.flow: FlowSolution | None = None
         self.neighbours = NeighbourList(self.diameter, self.lx)
@@ -130,9 +131,7 @@ class Simulation:
             self.y_bounds[0],
             reservoir=cfg.flow.reservoir,
         )
-        g = throat_conductance(
-            throats.width, throats.length, self.diameter, cfg.fluid.viscosity, self.curve
-        )
+        g = self._conductance(throats.width, throats.length)
         t1 = time.perf_counter()
         flow = self._solver.solve(
             throats,

@@ -342,3 +342,26 @@ def test_random_graphs_conserve_mass_and_backends_agree(n, extra, seed):
         # ~1e-12·Q_total, so allow 1e-11 here (the lattice tests hold 1e-12)
         assert np.max(np.abs(imbalance)) <= 1e-11 * max(sol.inlet_flow, 1e-300) + 1e-40
         assert sol.inlet_flow == pytest.approx(sol.outlet_flow, rel=1e-11, abs=1e-30)
+
+
+def test_conductance_cache_equals_a_fresh_evaluation_bitwise():
+    """Recomputing only the changed throats gives bitwise the full evaluation: unchanged,
+    few changed (the cached path), many changed, a new size, and a throat that moved to
+    another position with the same (w, l)."""
+    from porenet.curve import PermeabilityCurve
+    from porenet.flow import ConductanceCache, throat_conductance
+
+    curve = PermeabilityCurve.load()
+    d, mu = 30e-6, 1e-3
+    rng = np.random.default_rng(5)
+    w = d * rng.uniform(1.0, 3.0, 400)
+    ln = d * rng.uniform(0.3, 2.0, 400)
+    cache = ConductanceCache(d, mu, curve)
+    few = w.copy()
+    few[[3, 77]] *= 1.0 + 1e-15
+    many = w * (1.0 + rng.normal(0, 1e-3, w.size))
+    swapped = w.copy()
+    swapped[[10, 11]] = swapped[[11, 10]]
+    for wi, li in ((w, ln), (w, ln), (few, ln), (many, ln), (w[:300], ln[:300]), (swapped, ln)):
+        got = cache(wi, li)
+        np.testing.assert_array_equal(got, throat_conductance(wi, li, d, mu, curve))
