@@ -1110,13 +1110,13 @@ def _markdown(r: ReportData) -> str:
         ]
     lines += [
         "`contact_rule_slide` resolves every contact by the frictionless projection; "
-        "`line_push_project` resolves so the grains the inlet overtakes instead of pushing them "
-        "along the flow (in a jammed layer nearly every grain hangs in a chain from the inlet, "
-        "docs/dynamics.md §3b). Both let touching grains slide past each other, and neither met "
+        "`line_push_project` resolves so only the grains the inlet overtakes, instead of "
+        "pushing them along the flow (in a jammed layer nearly every grain hangs in a chain "
+        "from the inlet, docs/dynamics.md §3b). Both let touching grains slide past each other, and neither met "
         "the steady-state criterion (docs/contact_rules.md, docs/dynamics.md §3b), so both run "
         "to at most "
         f"{min(preset.max_steps, preset.frictionless_max_steps)} steps; the last column gives "
-        f"the net displacement of the fastest grain over the last steady-state window "
+        f"the largest net displacement of a grain over the last steady-state window "
         f"({config.run.steady_window} steps) when they stop (steady: below "
         f"{config.run.steady_tol:g} d).",
         "",
@@ -1330,12 +1330,25 @@ def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -
             and _peak_agreement(phi0, peaks[phi0]) is False
             and any(abs(a - 60.0) <= 10.0 for a in slide_angles)
         ):
+            project = next((r for r in sens_rows if r[0] == "line_push_project"), None)
+            project_angles = (
+                [float(a) for a in re.findall(r"(\d+)°", str(project[1]))] if project else []
+            )
+            also = (
+                " It appears too when only the grains the inlet overtakes slide "
+                f"(`line_push_project`, peaks {project[1]}): in a jammed layer most grains "
+                "hang in chains from the inlet, so that is most of the layer."
+                if any(abs(a - 60.0) <= 10.0 for a in project_angles)
+                else ""
+            )
             parts.append(
                 "The paper's 60° at φ = 0.71 appears in our runs under frictionless sliding "
                 f"(peaks {rule[1]}), not under the stop rule (peaks {ref[1]}): with the stop "
                 "rule a grain halts where it meets the grain ahead of it, so contacts form "
                 "along the direction of motion and chains line up with the flow (90°); grains "
-                "that slide off each other settle at 60°, the close-packed direction. The paper "
+                "that slide off each other settle at 60°, the close-packed direction."
+                + also
+                + " The paper "
                 "states the stop rule but not how a contact that is not head-on resolves; one "
                 "reading consistent with our data is that its grains partly slid."
             )
