@@ -863,7 +863,8 @@ class PressureSolver:
                 continue
             q = _total_flow(cs.x, cs.c_in, cs.c_out, pi, po)
             target = max(self.rtol * q, floor)
-            rnorm = cs.true_residual()
+            if k:  # (with no iteration, CG's rnorm is the true residual of this x already)
+                rnorm = cs.true_residual()
             if rnorm <= target:
                 break
             # The true residual cannot be computed more accurately than ε·‖|b| + |L||p|‖ (≤ the
