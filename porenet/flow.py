@@ -151,7 +151,10 @@ class ConductanceCache:
             if changed.size <= w.size // 4:
                 g = self._g.copy()
                 if changed.size:
-                    g[changed] = self._conductance(w[changed], ln[changed])
+                    try:
+                        g[changed] = self._conductance(w[changed], ln[changed])
+                    except InputError:
+                        g = None  # the full evaluation below names the throat by its index
         if g is None:
             g = self._conductance(w, ln)
         g.setflags(write=False)  # returned and kept: a caller cannot corrupt the next call
@@ -378,7 +381,7 @@ class _LaggedCholeskyCG:
         self.iteration_cost = 0.0
         self.cycle_cost = 0.0
         self.cycle_solves = 0
-        self.first_lagged_cost: float | None = None  # work of the last measured 2nd solve
+        self.first_lagged_its: int | None = None  # iterations of the last measured 2nd solve
         self.short_cycles = 0  # cycles of length one since it was measured
 
     def _allocate_system(self, n: int, e: int) -> None:
@@ -579,15 +582,24 @@ class _LaggedCholeskyCG:
         self.cycle_cost += marginal
         predicted = marginal
         if self.cycle_solves == 2:
-            self.first_lagged_cost = marginal
+            self.first_lagged_its = its
             self.short_cycles = 0
-        elif self.cycle_solves == 1 and self.first_lagged_cost is not None:
+        elif self.cycle_solves == 1 and self.first_lagged_its is not None:
             if self.short_cycles < self.EXPLORE_AFTER:
-                predicted = max(marginal, self.first_lagged_cost)
+                # in iterations, priced at the current factor (its size changes with the topology)
+                predicted = max(marginal, self.first_lagged_its * self.iteration_cost)
         want = its > refresh_iterations or predicted > self.cycle_cost / self.cycle_solves
         if want and self.cycle_solves == 1:
             self.short_cycles += 1
         return want
+
+    def lagged_solve_failed(self, its: int) -> None:
+        """CG with the lagged factor broke down or hit its short cap after ``its`` iterations
+        (the factor is rebuilt at once): if it was the first lagged solve of the cycle, it is the
+        measurement the prediction needs, at least as costly as the iterations it spent."""
+        if self.cycle_solves == 1:
+            self.first_lagged_its = its
+            self.short_cycles = 0
 
 
 def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
@@ -859,6 +871,7 @@ class PressureSolver:
                         f"flow; {cs.n} pores, pc={self.pc})"
                     )
                 cs.x[:] = cs.x0  # the lagged factor failed: rebuild it and start again
+                cs.lagged_solve_failed(k)
                 self._refresh_next = True
                 continue
             q = _total_flow(cs.x, cs.c_in, cs.c_out, pi, po)

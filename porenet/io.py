@@ -171,7 +171,16 @@ def git_commit(start: str | Path | None = None) -> str:
             check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+            # no optional locks: a status run by every worker must not block a commit
+            [
+                "git",
+                "--no-optional-locks",
+                "-C",
+                str(here),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+            ],  # fmt: skip
             capture_output=True,
             text=True,
             timeout=5,

@@ -415,7 +415,13 @@ def _refresh_cycles(cs: _LaggedCholeskyCG, iterations, solves: int) -> list[int]
     cs.start_cycle()
     for _ in range(solves):
         k += 1
-        if cs.want_refresh(iterations(k), refresh_iterations=10**6):
+        its = iterations(k)
+        if its < 0:  # CG with the lagged factor failed after −its: rebuilt, solved again
+            cs.lagged_solve_failed(-its)
+            cycles.append(k)
+            cs.start_cycle()
+            k, its = 1, 1
+        if cs.want_refresh(its, refresh_iterations=10**6):
             cycles.append(k)
             cs.start_cycle()
             k = 0
@@ -451,3 +457,14 @@ def test_refresh_rule_keeps_the_factor_while_lagged_solves_are_cheap():
     cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else 2 + k, 400)
     # (40 + 1 + Σ_{k=2..K} (2 + k))/K is least near K = 9
     assert min(cycles[1:]) >= 7 and max(cycles) <= 11
+
+
+def test_refresh_rule_learns_from_a_failed_lagged_solve():
+    """Lagged solves that break down (or hit the short cap) count as the measurement of the
+    first lagged solve: the rule then refreshes before every solve instead of alternating."""
+    cs = _LaggedCholeskyCG(4, 4)
+    cs.factor_cost, cs.iteration_cost = 16.0, 1.0
+    cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else -100, 200)
+    explore = cs.EXPLORE_AFTER
+    assert cycles[0] == 2  # the first lagged solve, which failed
+    assert cycles[1 : 1 + 2 * (explore + 1)] == ([1] * explore + [2]) * 2

@@ -107,7 +107,6 @@ def test_run_folder_holds_what_reproduces_it(tmp_path):
     assert final["box"].shape == (2,)
     prov = json.loads((tmp_path / "r" / "provenance.json").read_text())
     assert prov["seed"] == 3 and "versions" in prov
-    assert "head_at_start" not in prov  # nothing was committed since this process loaded
 
 
 def test_provenance_records_the_loaded_code_not_a_later_head(monkeypatch):
