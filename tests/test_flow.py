@@ -365,3 +365,12 @@ def test_conductance_cache_equals_a_fresh_evaluation_bitwise():
     for wi, li in ((w, ln), (w, ln), (few, ln), (many, ln), (w[:300], ln[:300]), (swapped, ln)):
         got = cache(wi, li)
         np.testing.assert_array_equal(got, throat_conductance(wi, li, d, mu, curve))
+    cache(swapped, ln)
+    bad = swapped.copy()
+    bad[123] = 0.5 * d  # overlapping grains, on the cached (few changed) path
+    with pytest.raises(InputError, match="w/d = 0.5 "):
+        cache(bad, ln)
+    short = ln.copy()
+    short[123] = 0.0  # the error names the throat by its index in the whole array
+    with pytest.raises(InputError, match="throat 123 has length"):
+        cache(swapped, short)
