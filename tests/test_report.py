@@ -97,6 +97,12 @@ def test_tiny_report_end_to_end(tmp_path):
     assert all(c["verdict"] for c in numbers["comparison"])
     assert "| quantity | ours | paper | verdict |" in text
     assert set(numbers["flatness"]) == {"0.57", "0.71", "0.8"}
+    # the touching-tolerance table at every sensitivity porosity, each δ of the preset
+    deltas = numbers["delta_sensitivity"]
+    assert set(deltas) == {"0.71"}
+    assert [r["delta"] for r in deltas["0.71"]] == [0.01, 0.1]
+    assert deltas["0.71"][0]["pairs_mean"] <= deltas["0.71"][1]["pairs_mean"]
+    assert "Touching tolerance δ at φ = 0.71" in text
     # every run folder's commit is listed (the runs may predate the page's commit)
     assert sum(numbers["run_commits"].values()) == span["runs"]
     assert "commits of the runs" in text

@@ -757,12 +757,15 @@ def build_report(
         sens_by_phi[phi] = [r for r in rows if r is not None]
     sens_phi = preset.sensitivity_porosities[0]
     sens_rows = sens_by_phi[sens_phi]
-    delta_table = delta_sensitivity(
-        [_final_positions(run_folder(main_runs, sens_phi, s)) for s in sens_seeds],
-        d,
-        lx_of[sens_phi],
-        list(preset.deltas),
-    )
+    delta_table = {
+        phi: delta_sensitivity(
+            [_final_positions(run_folder(main_runs, phi, s)) for s in sens_seeds],
+            d,
+            lx_of[phi],
+            list(preset.deltas),
+        )
+        for phi in preset.sensitivity_porosities
+    }
 
     # 5. the document -------------------------------------------------------------------------------
     wall = time.perf_counter() - t_start
@@ -782,6 +785,19 @@ def build_report(
         "run_commits": run_commits(runs),
         "histogram_history": {str(p): rows for p, rows in history.items()},
         "sensitivity_steps": {str(p): v for p, v in sens_steps.items()},
+        "delta_sensitivity": {
+            str(p): [
+                {
+                    "delta": r.delta,
+                    "pairs_mean": r.mean_pairs,
+                    "pairs_std_error": r.std_error_pairs,
+                    "contact_number": r.contact_number,
+                    "peaks_deg": list(r.peak_angles),
+                }
+                for r in t.rows
+            ]
+            for p, t in delta_table.items()
+        },
         "sensitivity_not_run": sens_not_run,
         "config": config.to_dict(),
         "peaks": {str(p): [float(a) for a in peaks[p].angles] for p in peaks},
@@ -1137,11 +1153,15 @@ def _markdown(r: ReportData) -> str:
         "its own curve's κ0. Differences between cases are to be read against the spread "
         "between realizations (the ± s.e. of the main table).",
         "",
-        "Touching tolerance δ (same final states, pairs with distance ≤ d(1 + δ)):",
-        "",
-        delta_table.to_markdown(),
-        "",
     ]
+    for phi, table in delta_table.items():
+        lines += [
+            f"Touching tolerance δ at φ = {phi:.2f} (the final states of the main runs of these "
+            "realizations, pairs with distance ≤ d(1 + δ)):",
+            "",
+            table.to_markdown(),
+            "",
+        ]
     lines += [
         "## Comparison with the paper",
         "",
