@@ -602,6 +602,30 @@ class _LaggedCholeskyCG:
             self.short_cycles = 0
 
 
+def fill_reducing_ordering_name(PETSc: Any = None) -> str:
+    """The ordering :func:`_fill_reducing_ordering` uses here: ``"amd"`` if this PETSc has
+    SuiteSparse's AMD, else ``"qmd"``; ``"rcm (scipy)"`` without petsc4py. Recorded in a
+    run's provenance (``versions()``): two machines can differ in it, and then their runs
+    agree to the solver tolerance, not bit for bit."""
+    if PETSc is None:
+        try:
+            PETSc = import_petsc()
+        except InputError:
+            return "rcm (scipy)"
+    probe = PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF)
+    try:
+        probe.setValue(0, 0, 1.0)
+        probe.assemble()
+        rperm, cperm = probe.getOrdering("amd")
+        rperm.destroy()
+        cperm.destroy()
+        return "amd"
+    except PETSc.Error:  # a PETSc built without SuiteSparse
+        return "qmd"
+    finally:
+        probe.destroy()
+
+
 def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """A fill-reducing elimination order of the pore graph: approximate minimum degree
     (PETSc's ``amd``, from SuiteSparse) where PETSc has it, else PETSc's quotient minimum
@@ -629,10 +653,7 @@ def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarra
     )
     mat.assemble()
     try:
-        try:
-            rperm, cperm = mat.getOrdering("amd")
-        except PETSc.Error:  # a PETSc built without SuiteSparse
-            rperm, cperm = mat.getOrdering("qmd")
+        rperm, cperm = mat.getOrdering(fill_reducing_ordering_name(PETSc))
         perm = np.array(rperm.getIndices(), dtype=np.int64)
         rperm.destroy()
         cperm.destroy()

@@ -204,8 +204,10 @@ def versions() -> dict[str, str]:
     except (ImportError, InputError):
         out["petsc"] = "not installed"
     from porenet import __version__
+    from porenet.flow import fill_reducing_ordering_name
 
     out["porenet"] = __version__
+    out["fill_reducing_ordering"] = fill_reducing_ordering_name()
     return out
 
 

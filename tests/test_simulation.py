@@ -107,6 +107,8 @@ def test_run_folder_holds_what_reproduces_it(tmp_path):
     assert final["box"].shape == (2,)
     prov = json.loads((tmp_path / "r" / "provenance.json").read_text())
     assert prov["seed"] == 3 and "versions" in prov
+    # runs on PETSc builds with and without SuiteSparse order the pores differently
+    assert prov["versions"]["fill_reducing_ordering"] in {"amd", "qmd", "rcm (scipy)"}
 
 
 def test_provenance_records_the_loaded_code_not_a_later_head(monkeypatch):
