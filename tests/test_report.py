@@ -103,6 +103,7 @@ def test_tiny_report_end_to_end(tmp_path):
     assert [r["delta"] for r in deltas["0.71"]] == [0.01, 0.1]
     assert deltas["0.71"][0]["pairs_mean"] <= deltas["0.71"][1]["pairs_mean"]
     assert "Touching tolerance δ at φ = 0.71" in text
+    assert "Time step (the paper: the pattern is invariant to a smaller Δt)" in text
     # every run folder's commit is listed (the runs may predate the page's commit)
     assert sum(numbers["run_commits"].values()) == span["runs"]
     assert "commits of the runs" in text

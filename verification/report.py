@@ -884,7 +884,7 @@ class ReportData:
 
 def _markdown(r: ReportData) -> str:
     preset, config, curve, kstats, peaks = r.preset, r.config, r.curve, r.kstats, r.peaks
-    interior_peaks, fit, conf_pngs, sens_rows = r.interior_peaks, r.fit, r.conf_pngs, r.sens_rows
+    interior_peaks, fit, conf_pngs = r.interior_peaks, r.fit, r.conf_pngs
     delta_table, wall, run_wall, prov = r.delta_table, r.wall, r.run_wall, r.prov
     d = config.grains.diameter
     lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
@@ -1174,7 +1174,7 @@ def _markdown(r: ReportData) -> str:
             [[c["quantity"], c["ours"], c["paper"], c["verdict"]] for c in r.comparison],
         ),
         "",
-        _discussion(preset, peaks, fit, kstats, sens_rows, r.comparison, r.sens_steps),
+        _discussion(preset, peaks, fit, kstats, r.sens_by_phi, r.comparison, r.sens_steps),
         "",
     ]
     lines += [
@@ -1299,7 +1299,8 @@ def _step_cap_effect(sens_rows: list) -> str | None:
     )
 
 
-def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -> str:
+def _discussion(preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps) -> str:
+    sens_rows = sens_by_phi[preset.sensitivity_porosities[0]]
     parts = []
     if preset.grains < 40 or preset.realizations < 5:
         parts.append(
@@ -1389,6 +1390,9 @@ def _discussion(preset, peaks, fit, kstats, sens_rows, comparison, sens_steps) -
     steps = _steps_discussion(kstats, sens_steps)
     if steps:
         parts.append(steps)
+    time_step = _time_step_discussion(kstats, sens_by_phi)
+    if time_step:
+        parts.append(time_step)
     shape = _shape_discussion(comparison)
     if shape:
         parts.append(shape)
@@ -1456,6 +1460,44 @@ def _fit_discussion(fit) -> str:
             else " The two factors agree within 10 %: up to the normalisation our κ(φ) has the "
             "paper's shape."
         )
+    )
+
+
+def _time_step_discussion(kstats: dict, sens_by_phi: dict) -> str | None:
+    """The paper's claim that the pattern is invariant to a smaller Δt, against our
+    ``dt_halved`` case: its changes beside the spread between realizations."""
+    cases = {}
+    for phi, rows in sens_by_phi.items():
+        ref = next((r for r in rows if r[0] == "reference"), None)
+        half = next((r for r in rows if r[0] == "dt_halved"), None)
+        k = kstats.get(phi)
+        if ref is None or half is None or not k or k["runs"] < 2:
+            continue
+        spread = k["kappa_ratio_se"] * np.sqrt(k["runs"]) / k["kappa_ratio_mean"]
+        cases[phi] = (half[2] / ref[2] - 1.0, spread, ref[1], half[1], half[3] / ref[3] - 1.0)
+    if not cases:
+        return None
+    phis = list(cases)
+    within = [p for p in phis if abs(cases[p][0]) <= cases[p][1]]
+    verdict = (
+        "all within the spread between realizations: at this resolution our pattern is "
+        "invariant too"
+        if len(within) == len(phis)
+        else "beyond the spread between realizations at φ = "
+        + _phis([p for p in phis if p not in within])
+        + ", so there the step bound matters"
+    )
+    return (
+        "Time step (the paper: the pattern is invariant to a smaller Δt). Halving our step "
+        "bound (`dt_halved` against the reference rows) changes, "
+        + "; ".join(
+            f"at φ = {p:.2f}, κ_macro/κ0 by {100 * cases[p][0]:+.1f} % (spread between "
+            f"realizations, the standard deviation of the main runs: {100 * cases[p][1]:.1f} %), "
+            f"the folded peaks from {cases[p][2] or 'none'} to {cases[p][3] or 'none'} and the "
+            f"touching pairs by {100 * cases[p][4]:+.1f} %"
+            for p in phis
+        )
+        + f": {verdict}."
     )
 
 
