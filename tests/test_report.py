@@ -85,6 +85,7 @@ def test_tiny_report_end_to_end(tmp_path):
     span = numbers["run_makespan"]
     assert span["runs"] == 3 * 2 + 8 and 0.0 < span["makespan_s"] < 600.0
     assert 0.0 < span["busy_s"] <= span["makespan_s"] + 1.0 and span["busy_s"] <= span["run_s"]
+    assert span["main"]["runs"] == 3 * 2 and 0.0 < span["main"]["busy_s"] <= span["busy_s"]
     assert f"Computing its {span['runs']} runs" in text and "min wall time" in text
     # the comparison table: one row per statement of the paper, every row with a verdict
     quantities = [c["quantity"] for c in numbers["comparison"]]

@@ -771,6 +771,7 @@ def build_report(
     wall = time.perf_counter() - t_start
     run_wall = sum(v["wall_time_s"] for v in kstats.values())
     makespan = run_makespan(runs)
+    makespan["main"] = run_makespan(main_runs)
     comparison = comparison_rows(
         peaks, peak_err, interior_peaks, interior_peak_err, flatness, fit, kstats
     )
@@ -896,7 +897,8 @@ def _markdown(r: ReportData) -> str:
         "computing, counting each run's last sitting only; "
         f"{r.makespan['makespan_s'] / 3600:.1f} h from the first start to the last "
         "finish, pauses between sittings included); the "
-        f"main runs took {run_wall:.0f} s of run time summed over runs"
+        f"main runs took {r.makespan['main']['busy_s'] / 60:.1f} min of that wall time "
+        f"({run_wall:.0f} s of run time summed over runs)"
         f"; this invocation took {wall:.0f} s wall time, reusing finished runs from "
         f"`out/report/{preset.name}/`. Every number below is computed from the runs, made by the code "
         "at the commits listed in the provenance section, and analysed by the code at the "
