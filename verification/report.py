@@ -1392,7 +1392,7 @@ def _discussion(preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps)
     steps = _steps_discussion(kstats, sens_steps)
     if steps:
         parts.append(steps)
-    time_step = _time_step_discussion(kstats, sens_by_phi)
+    time_step = _time_step_discussion(kstats, sens_by_phi, preset.sensitivity_realizations)
     if time_step:
         parts.append(time_step)
     shape = _shape_discussion(comparison)
@@ -1465,39 +1465,56 @@ def _fit_discussion(fit) -> str:
     )
 
 
-def _time_step_discussion(kstats: dict, sens_by_phi: dict) -> str | None:
+def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str | None:
     """The paper's claim that the pattern is invariant to a smaller Δt, against our
-    ``dt_halved`` case: its changes beside the spread between realizations."""
+    ``dt_halved`` case (``n_case`` realizations): its κ against the main runs' mean, in
+    standard errors of the difference σ·√(1/n_case + 1/N) (σ the main runs' standard
+    deviation); its peaks and touching pairs beside the reference rows (same seeds)."""
     cases = {}
     for phi, rows in sens_by_phi.items():
         ref = next((r for r in rows if r[0] == "reference"), None)
         half = next((r for r in rows if r[0] == "dt_halved"), None)
         k = kstats.get(phi)
-        if ref is None or half is None or not k or k["runs"] < 2:
+        if ref is None or half is None or not k or k["runs"] < 2 or not k["kappa_ratio_se"] > 0:
             continue
-        spread = k["kappa_ratio_se"] * np.sqrt(k["runs"]) / k["kappa_ratio_mean"]
-        cases[phi] = (half[2] / ref[2] - 1.0, spread, ref[1], half[1], half[3] / ref[3] - 1.0)
+        sigma = k["kappa_ratio_se"] * np.sqrt(k["runs"])
+        z = (half[2] - k["kappa_ratio_mean"]) / (sigma * np.sqrt(1 / n_case + 1 / k["runs"]))
+        cases[phi] = (
+            half[2],
+            k["kappa_ratio_mean"],
+            k["runs"],
+            z,
+            ref[1],
+            half[1],
+            ref[3],
+            half[3],
+        )
     if not cases:
         return None
     phis = list(cases)
-    within = [p for p in phis if abs(cases[p][0]) <= cases[p][1]]
-    verdict = (
-        "all within the spread between realizations: at this resolution our pattern is "
-        "invariant too"
-        if len(within) == len(phis)
-        else "beyond the spread between realizations at φ = "
-        + _phis([p for p in phis if p not in within])
-        + ", so there the step bound matters"
-    )
+    beyond = [p for p in phis if abs(cases[p][3]) >= 2.0]
+    if not beyond:
+        verdict = "within two standard errors everywhere: consistent with the paper's invariance"
+    else:
+        verdict = f"beyond two standard errors at φ = {_phis(beyond)}"
+        signs = {np.sign(cases[p][3]) for p in beyond}
+        if len(signs) > 1:
+            verdict += (
+                ", in opposite directions, which points to scatter (each standard deviation "
+                "rests on a few runs) more than to a systematic effect of Δt; more "
+                "realizations would decide"
+            )
+        else:
+            verdict += ": Δt may matter there; more realizations would decide"
     return (
-        "Time step (the paper: the pattern is invariant to a smaller Δt). Halving our step "
-        "bound (`dt_halved` against the reference rows) changes, "
+        "Time step (the paper: the pattern is invariant to a smaller Δt). With the step bound "
+        f"halved (`dt_halved`, {n_case} realizations) "
         + "; ".join(
-            f"at φ = {p:.2f}, κ_macro/κ0 by {100 * cases[p][0]:+.1f} % (spread between "
-            f"realizations, the standard deviation of the main runs: {100 * cases[p][1]:.1f} %), "
-            f"the folded peaks from {cases[p][2] or 'none'} to {cases[p][3] or 'none'} and the "
-            f"touching pairs by {100 * cases[p][4]:+.1f} %"
-            for p in phis
+            f"at φ = {p:.2f} κ_macro/κ0 is {c[0]:.3g} against {c[1]:.3g} for the {c[2]} main "
+            f"runs ({100 * (c[0] / c[1] - 1):+.1f} %, {c[3]:+.1f} standard errors of the "
+            f"difference), the folded peaks {c[5] or 'none'} against {c[4] or 'none'} and the "
+            f"touching pairs {c[7]:.0f} against {c[6]:.0f} for the same seeds"
+            for p, c in cases.items()
         )
         + f": {verdict}."
     )
