@@ -397,8 +397,8 @@ def pcg(
     min(n, nf) unknowns (see :func:`cholesky_solve`) and unknowns nf … n − 1 are scaled by
     1/diag — a block-diagonal SPD preconditioner. Stops when the recursively updated residual
     ‖r‖₂ ≤ ``atol`` (also checked before the first iteration) or after ``max_it`` iterations.
-    Workspace r, z, pvec, q (n) and y (nf). Returns (iterations, ‖r‖₂, status): status 1 converged, 0 iteration cap,
-    −1 breakdown (pᵀLp ≤ 0 or a non-finite value: not SPD).
+    Workspace r, z, pvec, q (n) and y (nf). Returns (iterations, ‖r‖₂, status): status 1
+    converged, 0 iteration cap, −1 breakdown (pᵀLp ≤ 0 or a non-finite value: not SPD).
     """
     n = b.shape[0]
     rnorm = residual(ia, ib, gi, m, diag, x, b, r)

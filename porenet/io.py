@@ -172,15 +172,7 @@ def git_commit(start: str | Path | None = None) -> str:
         ).stdout.strip()
         dirty = subprocess.run(
             # no optional locks: a status run by every worker must not block a commit
-            [
-                "git",
-                "--no-optional-locks",
-                "-C",
-                str(here),
-                "status",
-                "--porcelain",
-                "--untracked-files=no",
-            ],  # fmt: skip
+            ["git", "--no-optional-locks", "-C", str(here), "status", "--porcelain", "-uno"],
             capture_output=True,
             text=True,
             timeout=5,

@@ -302,6 +302,16 @@ def _sens_row(label: str, folders: list[Path], d: float, lx: float) -> list:
     ]
 
 
+def _case_row(rows: list, label: str) -> list | None:
+    """The row of sensitivity case ``label`` (see :func:`_sens_row`), or None."""
+    return next((r for r in rows if r[0] == label), None)
+
+
+def _row_angles(row: list) -> list[float]:
+    """The folded peak angles (degrees) of a sensitivity row."""
+    return [float(a) for a in re.findall(r"(\d+)°", str(row[1]))]
+
+
 def _mean_steady_steps(folders: list[Path]) -> float | None:
     """Mean steps of the runs, or None unless every one of them became steady."""
     sums = [_summary(f) for f in folders]
@@ -755,8 +765,6 @@ def build_report(
         if any(_summary(f)["status"] != "steady" for f in base_folders):
             rows.append(sens_case(phi, "step_cap_x2", {}, extend_to=2 * preset.max_steps))
         sens_by_phi[phi] = [r for r in rows if r is not None]
-    sens_phi = preset.sensitivity_porosities[0]
-    sens_rows = sens_by_phi[sens_phi]
     delta_table = {
         phi: delta_sensitivity(
             [_final_positions(run_folder(main_runs, phi, s)) for s in sens_seeds],
@@ -835,7 +843,6 @@ def build_report(
                 fit=fit,
                 conf_pngs=conf_pngs,
                 anim_gifs=anim_gifs,
-                sens_rows=sens_rows,
                 sens_by_phi=sens_by_phi,
                 delta_table=delta_table,
                 wall=wall,
@@ -868,7 +875,6 @@ class ReportData:
     fit: object
     conf_pngs: dict
     anim_gifs: dict
-    sens_rows: list
     sens_by_phi: dict
     delta_table: object
     wall: float
@@ -1133,9 +1139,9 @@ def _markdown(r: ReportData) -> str:
         "`contact_rule_slide` resolves every contact by the frictionless projection; "
         "`line_push_project` resolves so only the grains the inlet overtakes, instead of "
         "pushing them along the flow (in the jammed layers examined most grains hang in chains "
-        "from the inlet, docs/dynamics.md §3b). Both let touching grains slide past each other, and neither met "
-        "the steady-state criterion (docs/contact_rules.md, docs/dynamics.md §3b), so both run "
-        "to at most "
+        "from the inlet, docs/dynamics.md §3b). Both let touching grains slide past each "
+        "other, and neither met the steady-state criterion (docs/contact_rules.md, "
+        "docs/dynamics.md §3b), so both run to at most "
         f"{min(preset.max_steps, preset.frictionless_max_steps)} steps; the last column gives "
         f"the largest net displacement of a grain over the last steady-state window "
         f"({config.run.steady_window} steps) when they stop (steady: below "
@@ -1202,9 +1208,9 @@ def _markdown(r: ReportData) -> str:
         ),
         "",
         (
-            "Each run folder's `provenance.json` records the repository's commit when the run "
-            "began (with a flag for uncommitted changes); with several commits listed, `git "
-            "diff` between them shows what changed. "
+            "Each run folder's `provenance.json` records the commit of the code the computing "
+            "process had loaded (with a flag for uncommitted changes); with several commits "
+            "listed, `git diff` between them shows what changed. "
             if len(r.run_commits) > 1
             else ""
         )
@@ -1337,8 +1343,8 @@ def _discussion(preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps)
             "The paper does not describe its inlet and outlet rows in enough detail to tell whether its "
             "runs had the same pile-up; its Fig. 6 images are not in the source we have."
         )
-    rule = next((r for r in sens_rows if r[0] == "contact_rule_slide"), None)
-    ref = next((r for r in sens_rows if r[0] == "reference"), None)
+    rule = _case_row(sens_rows, "contact_rule_slide")
+    ref = _case_row(sens_rows, "reference")
     if rule is not None and ref is not None:
         parts.append(
             "Contact rule: the main runs use the paper's rule (a grain stops where it meets "
@@ -1350,16 +1356,14 @@ def _discussion(preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps)
             "steady state and packs the layer into hexagonal patches."
         )
         phi0 = preset.sensitivity_porosities[0]
-        slide_angles = [float(a) for a in re.findall(r"(\d+)°", str(rule[1]))]
+        slide_angles = _row_angles(rule)
         if (
             abs(phi0 - 0.71) < 1e-6
             and _peak_agreement(phi0, peaks[phi0]) is False
             and any(abs(a - 60.0) <= 10.0 for a in slide_angles)
         ):
-            project = next((r for r in sens_rows if r[0] == "line_push_project"), None)
-            project_angles = (
-                [float(a) for a in re.findall(r"(\d+)°", str(project[1]))] if project else []
-            )
+            project = _case_row(sens_rows, "line_push_project")
+            project_angles = _row_angles(project) if project else []
             also = (
                 " It appears too when only the grains the inlet overtakes slide "
                 f"(`line_push_project`, peaks {project[1]}): in the jammed layers we "
@@ -1472,32 +1476,32 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
     deviation); its peaks and touching pairs beside the reference rows (same seeds)."""
     cases = {}
     for phi, rows in sens_by_phi.items():
-        ref = next((r for r in rows if r[0] == "reference"), None)
-        half = next((r for r in rows if r[0] == "dt_halved"), None)
+        ref = _case_row(rows, "reference")
+        half = _case_row(rows, "dt_halved")
         k = kstats.get(phi)
         if ref is None or half is None or not k or k["runs"] < 2 or not k["kappa_ratio_se"] > 0:
             continue
         sigma = k["kappa_ratio_se"] * np.sqrt(k["runs"])
         z = (half[2] - k["kappa_ratio_mean"]) / (sigma * np.sqrt(1 / n_case + 1 / k["runs"]))
-        cases[phi] = (
-            half[2],
-            k["kappa_ratio_mean"],
-            k["runs"],
-            z,
-            ref[1],
-            half[1],
-            ref[3],
-            half[3],
-        )
+        cases[phi] = {
+            "kappa": half[2],
+            "kappa_main": k["kappa_ratio_mean"],
+            "runs": k["runs"],
+            "z": z,
+            "peaks_ref": ref[1],
+            "peaks": half[1],
+            "pairs_ref": ref[3],
+            "pairs": half[3],
+        }
     if not cases:
         return None
     phis = list(cases)
-    beyond = [p for p in phis if abs(cases[p][3]) >= 2.0]
+    beyond = [p for p in phis if abs(cases[p]["z"]) >= 2.0]
     if not beyond:
         verdict = "within two standard errors everywhere: consistent with the paper's invariance"
     else:
         verdict = f"beyond two standard errors at φ = {_phis(beyond)}"
-        signs = {np.sign(cases[p][3]) for p in beyond}
+        signs = {np.sign(cases[p]["z"]) for p in beyond}
         if len(signs) > 1:
             verdict += (
                 ", in opposite directions, which points to scatter (each standard deviation "
@@ -1510,10 +1514,11 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
         "Time step (the paper: the pattern is invariant to a smaller Δt). With the step bound "
         f"halved (`dt_halved`, {n_case} realizations) "
         + "; ".join(
-            f"at φ = {p:.2f} κ_macro/κ0 is {c[0]:.3g} against {c[1]:.3g} for the {c[2]} main "
-            f"runs ({100 * (c[0] / c[1] - 1):+.1f} %, {c[3]:+.1f} standard errors of the "
-            f"difference), the folded peaks {c[5] or 'none'} against {c[4] or 'none'} and the "
-            f"touching pairs {c[7]:.0f} against {c[6]:.0f} for the same seeds"
+            f"at φ = {p:.2f} κ_macro/κ0 is {c['kappa']:.3g} against {c['kappa_main']:.3g} for "
+            f"the {c['runs']} main runs ({100 * (c['kappa'] / c['kappa_main'] - 1):+.1f} %, "
+            f"{c['z']:+.1f} standard errors of the difference), the folded peaks "
+            f"{c['peaks'] or 'none'} against {c['peaks_ref'] or 'none'} and the touching pairs "
+            f"{c['pairs']:.0f} against {c['pairs_ref']:.0f} for the same seeds"
             for p, c in cases.items()
         )
         + f": {verdict}."
