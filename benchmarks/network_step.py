@@ -10,10 +10,11 @@ full re-triangulation path as the baseline at the smallest size. ``--profile``: 
 both rules, in the free phase (the first ``--steps`` steps from the lattice, φ = 0.71) and
 in the jammed phase (from ``benchmarks/data/jammed_40x40_phi057.npz``: a φ = 0.57 layer after
 5000 stop-rule steps) and in the late phase of a φ = 0.80 run (``late_40x40_phi080.npz``, also
-on the full re-triangulation path as a baseline; free and late phases also with the previous
-pressure-refresh rule, ``refresh = "previous"``), with the split per step (triangulation, throats, pressure, drag,
-contacts, bookkeeping) and the contact step alone (one step's inputs replayed, so the
-rest of the step does not evict its data from the caches). Tables are printed and stored in benchmarks/results/*.json.
+on the full re-triangulation path as a baseline; free and late phases also with the pressure
+solver of commit ``BASELINE_FLOW``, ``flow = "0b561ef"``), with the split per step
+(triangulation, throats, pressure, drag, contacts, bookkeeping) and the contact step alone
+(one step's inputs replayed, so the rest of the step does not evict its data from the
+caches). Tables are printed and stored in benchmarks/results/*.json.
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pressure_solve import load_baseline
 
-from porenet.flow import _LaggedCholeskyCG
+import porenet.simulation as simulation
 from porenet.io import git_commit, versions, write_npz_atomic
 from porenet.params import SimulationConfig
 from porenet.simulation import NetworkState, Simulation
@@ -38,6 +40,9 @@ JAMMED = HERE / "data" / "jammed_40x40_phi057.npz"
 #: a φ = 0.80 layer after 78000 stop-rule steps of a paper-preset run (seed 1, commit 6c66b88):
 #: dendrites, and a void near the inlet bridged by edges spanning 0.32·lx
 LATE = HERE / "data" / "late_40x40_phi080.npz"
+#: the pressure solver before the cost-based ordering, the calibrated work units and the
+#: back-off of the re-measurements (issue 10, 2026-12-18, third session)
+BASELINE_FLOW = "0b561ef"
 
 
 def config(n: int, porosity: float, rule: str, path: str = "incremental") -> SimulationConfig:
@@ -118,8 +123,6 @@ def _line(label: str, r: dict) -> str:
 
 def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
     """ms of one contact step, its inputs captured from the next step and replayed alone."""
-    import porenet.simulation as simulation
-
     captured = {}
     real = simulation.contact_step
 
@@ -141,24 +144,25 @@ def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
 
 
 def profile(steps: int) -> list[dict]:
-    """Free, jammed and late (φ = 0.80) phases, both rules; in the late phase also the stop
-    rule on the full re-triangulation path, which is what every step of such a layer cost
-    before the incremental path accepted edges longer than lx/4 (the baseline of that fix)."""
+    """Free, jammed and late (φ = 0.80) phases, both rules; in the free and late phases also
+    the stop rule with the pressure solver of commit ``BASELINE_FLOW`` (the refresh and
+    ordering rules before the work-unit calibration) and, late, the full re-triangulation
+    path, which is what every step of such a layer cost before the incremental path accepted
+    edges longer than lx/4."""
     rows = []
-    # refresh "previous": the refresh rule before the first lagged solve was predicted
-    # (_LaggedCholeskyCG.EXPLORE_AFTER = 0), the baseline of that change
-    cases = [("free", r, "incremental", "predicted") for r in ("stop", "slide")]
-    cases += [("free", "stop", "incremental", "previous")]
-    cases += [("jammed", r, "incremental", "predicted") for r in ("stop", "slide")]
+    cases = [("free", r, "incremental", "current") for r in ("stop", "slide")]
+    cases += [("free", "stop", "incremental", BASELINE_FLOW)]
+    cases += [("jammed", r, "incremental", "current") for r in ("stop", "slide")]
     cases += [
-        ("late", "stop", "incremental", "predicted"),
-        ("late", "stop", "incremental", "previous"),
-        ("late", "stop", "full", "predicted"),
-        ("late", "slide", "incremental", "predicted"),
+        ("late", "stop", "incremental", "current"),
+        ("late", "stop", "incremental", BASELINE_FLOW),
+        ("late", "stop", "full", "current"),
+        ("late", "slide", "incremental", "current"),
     ]
-    explore = _LaggedCholeskyCG.EXPLORE_AFTER
-    for phase, rule, path, refresh in cases:
-        _LaggedCholeskyCG.EXPLORE_AFTER = explore if refresh == "predicted" else 0
+    solver = simulation.PressureSolver
+    baseline = load_baseline(BASELINE_FLOW).PressureSolver
+    for phase, rule, path, flow in cases:
+        simulation.PressureSolver = solver if flow == "current" else baseline
         try:
             if phase == "free":
                 sim = Simulation(config(40, 0.71, rule))
@@ -166,12 +170,12 @@ def profile(steps: int) -> list[dict]:
                 sim = jammed_simulation(rule, JAMMED if phase == "jammed" else LATE, path)
             r = measure(sim, steps if phase == "free" else max(50, steps // 5))
         finally:
-            _LaggedCholeskyCG.EXPLORE_AFTER = explore
-        r.update(phase=phase, rule=rule, side=40, path=path, refresh=refresh)
+            simulation.PressureSolver = solver
+        r.update(phase=phase, rule=rule, side=40, path=path, flow=flow)
         r["contact_step_alone_ms"] = contact_step_alone(sim, 500 if rule == "stop" else 20)
         rows.append(r)
         print(
-            _line(f"40x40 {phase} {rule} {path}" + (" prev" if refresh == "previous" else ""), r)
+            _line(f"40x40 {phase} {rule} {path}" + ("" if flow == "current" else f" {flow}"), r)
             + f"; contact step alone {r['contact_step_alone_ms']:.3f} ms; per step: "
             + ", ".join(f"{k} {v:.2f}" for k, v in r["solver"].items())
             + f", fallbacks {r['fallbacks_per_step']:.2f}",

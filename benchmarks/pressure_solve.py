@@ -33,18 +33,21 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINE = "b0538cb"
 
 
-def load_baseline():
+def load_baseline(commit: str = BASELINE):
+    """``porenet/flow.py`` as of ``commit``, loaded as a module (it imports the current
+    kernels, ``porenet._flow_kernels``)."""
     src = subprocess.run(
-        ["git", "-C", str(ROOT), "show", f"{BASELINE}:porenet/flow.py"],
+        ["git", "-C", str(ROOT), "show", f"{commit}:porenet/flow.py"],
         check=True,
         capture_output=True,
         text=True,
     ).stdout
-    path = Path(tempfile.mkdtemp()) / "flow_baseline.py"
+    name = f"flow_{commit}"
+    path = Path(tempfile.mkdtemp()) / f"{name}.py"
     path.write_text(src)
-    spec = importlib.util.spec_from_file_location("flow_baseline", path)
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["flow_baseline"] = mod
+    sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
 

@@ -342,11 +342,15 @@ class _LaggedCholeskyCG:
     kept for L at all. The preconditioner is the Cholesky factor of the matrix of the last
     refresh (a fill-reducing ordering reused across refreshes, an O(nnz(L)) symbolic analysis
     when the topology changed since the factor, a numeric factorisation); its pattern need
-    not match the current L (CG only applies it as an operator).
+    not match the current L (CG only applies it as an operator). Edge flips make the ordering
+    worse for the current graph (at 40×40 from the lattice, 2.2 M flops per factorisation
+    after 200 steps against 1.2 M with a fresh ordering), so a new one is computed once the
+    work lost to the worse fill since the last ordering exceeds its price (``_ordering_overdue``).
 
     Refresh by measured need, in deterministic work units (multiply-adds, not seconds, so a
-    run is reproducible): a factorisation costs F = Σ_j c_j² + 8·nnz(L) (numeric plus
-    symbolic), a CG iteration I = 2·nnz(L) + 2m + 6n. The factor is rebuilt before the next
+    run is reproducible, calibrated against time by benchmarks/pressure_work_units.py): a
+    factorisation costs F = Σ_j c_j² + 27·nnz(L) (numeric plus symbolic), a CG iteration
+    I = 5.7·nnz(L) + 1.2·(m + n). The factor is rebuilt before the next
     solve when that solve is predicted to cost more than the average cost per solve since the
     last refresh (the classic rule that minimises the mean cost of a refresh cycle), when a
     solve needed more than ``refresh_iterations``, or at once when CG with the lagged factor
@@ -357,11 +361,28 @@ class _LaggedCholeskyCG:
     cost far more (edge flips every step change a few dozen conductances by O(1): 40–48
     iterations at φ = 0.80 against 1 after a refresh). There the prediction is the cost of the
     first lagged solve last measured, so when refreshing every step is cheapest the cycle has
-    length one; every ``EXPLORE_AFTER`` such cycles one lagged solve is taken again to re-measure.
+    length one; after ``explore_after`` such cycles one lagged solve is taken again to re-measure
+    (16 at first, doubling up to 256 while the measurements confirm it).
     """
 
-    #: cycles of length one (refresh before every solve) before one lagged solve is measured again
+    #: cycles of length one (refresh before every solve) before one lagged solve is measured
+    #: again; the interval doubles, up to EXPLORE_MAX, each time the measurement confirms that
+    #: lagging does not pay (at φ = 0.80 a re-measured lagged solve costs 45–60 iterations,
+    #: five factorisations' worth), and returns to EXPLORE_AFTER when it does pay
     EXPLORE_AFTER = 16
+    EXPLORE_MAX = 256
+    #: the price of a new fill-reducing ordering, in factorisations at the ordering's own fill
+    #: (measured at 40×40: AMD with its graph 1.5 ms, a factorisation with fresh AMD 1.2–1.3 ms)
+    ORDERING_PRICE = 1.0
+    #: work units (flops of the numeric factorisation) per factor entry: in the factorisation
+    #: with its symbolic analysis, in one CG iteration (two triangular sweeps), and per pore
+    #: and internal throat in one CG iteration (product, updates, dots); measured by
+    #: benchmarks/pressure_work_units.py
+    #: (2026-12-18: 0.76 ns per flop; 27, 5.7 and 1.2 flops' time; misfit ≤ 7 % over 3 k–20 k
+    #: pores). Before, 8, 2 and 2–6 were assumed, which priced an iteration at half its time.
+    FACTOR_ENTRY_UNITS = 27.0
+    SOLVE_ENTRY_UNITS = 5.7
+    VECTOR_UNITS = 1.2
 
     def __init__(self, n: int, e: int) -> None:
         self._allocate_system(n, e)
@@ -370,6 +391,8 @@ class _LaggedCholeskyCG:
         # factor (of the matrix of the last refresh; its size nf may differ from n)
         self.perm: np.ndarray | None = None
         self.ordering_lnz = 0
+        self.ordering_cost = 0.0  # factor_cost at the ordering's own topology
+        self.ordering_excess = 0.0  # work spent since beyond ordering_cost (see _order)
         self._allocate_factor(n)
         self.li = np.empty(0, np.int32)
         self.lx = np.empty(0, np.float64)
@@ -383,6 +406,7 @@ class _LaggedCholeskyCG:
         self.cycle_solves = 0
         self.first_lagged_its: int | None = None  # iterations of the last measured 2nd solve
         self.short_cycles = 0  # cycles of length one since it was measured
+        self.explore_after = self.EXPLORE_AFTER  # short cycles before the next measurement
 
     def _allocate_system(self, n: int, e: int) -> None:
         """Buffers of the system: n pores, e throats."""
@@ -482,16 +506,17 @@ class _LaggedCholeskyCG:
             lnz, flops = _k.symbolic_cholesky(
                 self.cp, self.ci, self.parent, self.colcount, self.lp, self.work_i[0]
             )
-            if lnz > 1.3 * self.ordering_lnz:  # the topology drifted away from the ordering
+            if self._ordering_overdue(float(flops) + 8.0 * lnz):
                 lnz, flops = self._order()
             self.lnz = int(lnz)
             if self.li.size < lnz:
                 cap = int(1.2 * lnz)
                 self.li = np.empty(cap, np.int32)  # 4-byte rows: less memory traffic per solve
                 self.lx = np.empty(cap, np.float64)
-            self.factor_cost = float(flops) + 8.0 * lnz
-            self.iteration_cost = 2.0 * lnz + 2.0 * self.m + 6.0 * n
+            self.factor_cost = float(flops) + self.FACTOR_ENTRY_UNITS * lnz
+            self.iteration_cost = self.SOLVE_ENTRY_UNITS * lnz + self.VECTOR_UNITS * (self.m + n)
             self.symbolic_valid = True
+        self.ordering_excess += self.factor_cost - self.ordering_cost
         w = self.work_i
         status = _k.numeric_cholesky(
             self.cp,
@@ -539,8 +564,18 @@ class _LaggedCholeskyCG:
             self.cp, self.ci, self.parent, self.colcount, self.lp, self.work_i[0]
         )
         self.ordering_lnz = int(lnz)
+        self.ordering_cost = float(flops) + self.FACTOR_ENTRY_UNITS * lnz
+        self.ordering_excess = 0.0
         self.symbolic_valid = False
         return lnz, flops
+
+    def _ordering_overdue(self, factor_cost: float) -> bool:
+        """Whether to order anew before a factorisation of cost ``factor_cost`` with the
+        current ordering (ski rental): when the work spent beyond what the ordering's own fill
+        would cost (factorisations, and CG iterations through the larger factor), this one
+        included, exceeds the price of a new ordering, ``ORDERING_PRICE`` factorisations."""
+        excess = self.ordering_excess + factor_cost - self.ordering_cost
+        return excess > self.ORDERING_PRICE * self.ordering_cost
 
     def cg(self, atol: float, max_it: int) -> tuple[int, float, int]:
         r, z, pv, q = self.work_f
@@ -579,16 +614,16 @@ class _LaggedCholeskyCG:
         """Account one solve of ``its`` iterations; True when the factor should be rebuilt."""
         self.cycle_solves += 1
         marginal = its * self.iteration_cost
+        self.ordering_excess += its * self.SOLVE_ENTRY_UNITS * (self.lnz - self.ordering_lnz)
         self.cycle_cost += marginal
         predicted = marginal
-        if self.cycle_solves == 2:
-            self.first_lagged_its = its
-            self.short_cycles = 0
-        elif self.cycle_solves == 1 and self.first_lagged_its is not None:
-            if self.short_cycles < self.EXPLORE_AFTER:
+        if self.cycle_solves == 1 and self.first_lagged_its is not None:
+            if self.short_cycles < self.explore_after:
                 # in iterations, priced at the current factor (its size changes with the topology)
                 predicted = max(marginal, self.first_lagged_its * self.iteration_cost)
         want = its > refresh_iterations or predicted > self.cycle_cost / self.cycle_solves
+        if self.cycle_solves == 2:
+            self._measured_first_lagged(its, paid=not want)
         if want and self.cycle_solves == 1:
             self.short_cycles += 1
         return want
@@ -598,8 +633,17 @@ class _LaggedCholeskyCG:
         (the factor is rebuilt at once): if it was the first lagged solve of the cycle, it is the
         measurement the prediction needs, at least as costly as the iterations it spent."""
         if self.cycle_solves == 1:
-            self.first_lagged_its = its
-            self.short_cycles = 0
+            self._measured_first_lagged(its, paid=False)
+
+    def _measured_first_lagged(self, its: int, paid: bool) -> None:
+        """A first lagged solve took ``its`` iterations; ``paid``: keeping the factor for it
+        was cheaper than refreshing (the cycle goes on). Sets the next measurement's interval."""
+        if paid:
+            self.explore_after = self.EXPLORE_AFTER
+        elif self.first_lagged_its is not None:  # a re-measurement confirmed short cycles
+            self.explore_after = min(2 * self.explore_after, self.EXPLORE_MAX)
+        self.first_lagged_its = its
+        self.short_cycles = 0
 
 
 def fill_reducing_ordering_name(PETSc: Any = None) -> str:

@@ -348,7 +348,7 @@ def _split_throat(th, g, n, t):
 @requires_petsc
 def test_compiled_solver_keeps_its_factor_and_ordering_when_pores_come_and_go(run_sequence):
     """Pores gained or lost at a line resize the system; the solver keeps its lagged factor
-    and ordering (no new ordering) and still matches scipy's LU."""
+    and ordering (extended, not redone) and still matches scipy's LU."""
     sim, seq = run_sequence
     nets = networks(sim, seq)
     internal = [np.flatnonzero((th.pores >= 0).all(axis=1)) for th, _, _ in nets]
@@ -369,7 +369,11 @@ def test_compiled_solver_keeps_its_factor_and_ordering_when_pores_come_and_go(ru
         assert a.rel_residual <= 1e-12
         sizes.add(n)
     assert len(sizes) == 3
-    assert fast.stats["orderings"] == 1
+    resizes = sum(a[2] != b[2] for a, b in zip(sequence, sequence[1:], strict=False))
+    assert resizes == 30
+    # a resize does not force an ordering (one at the start; at most one more, when the work
+    # lost to the worse fill has paid for it, see _ordering_overdue)
+    assert fast.stats["orderings"] <= 2
     assert fast.stats["pc_builds"] < len(sequence)
 
 
@@ -428,25 +432,55 @@ def _refresh_cycles(cs: _LaggedCholeskyCG, iterations, solves: int) -> list[int]
     return cycles
 
 
+def _backoff_pattern(explore: int, cap: int, rounds: int) -> list[int]:
+    """Cycle lengths after the first measurement when every re-measurement confirms that
+    refreshing before every solve is cheapest: explore, 2·explore, … (≤ cap) short cycles,
+    each followed by one cycle of two solves (the re-measurement)."""
+    out, k = [], explore
+    for _ in range(rounds):
+        out += [1] * k + [2]
+        k = min(2 * k, cap)
+    return out
+
+
 @pytest.mark.parametrize("explore", [16, 0])
 def test_refresh_rule_refreshes_every_step_when_lagged_solves_cost_more_than_a_factor(explore):
     """The φ = 0.80 pattern: edge flips every step, 1 iteration with the exact factor, 45 with
     a factor one step old, a factorisation worth 16 iterations. Refreshing before every solve
     is cheapest (17 against 31 iterations' worth per step); the rule does it, re-measuring the
-    lagged solve every EXPLORE_AFTER cycles. EXPLORE_AFTER = 0 is the previous rule (the last
-    solve predicts the next), which cannot see this and alternates."""
+    lagged solve after 16, 32, 64, … such cycles (EXPLORE_AFTER, doubling up to EXPLORE_MAX).
+    EXPLORE_AFTER = 0 is the rule before (the last solve predicts the next), which cannot see
+    this and alternates."""
     cs = _LaggedCholeskyCG(4, 4)
     cs.factor_cost, cs.iteration_cost = 16.0, 1.0
-    cs.EXPLORE_AFTER = explore
-    cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else 45, 400)
+    cs.EXPLORE_AFTER = cs.explore_after = explore
+    cs.EXPLORE_MAX = 64
+    cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else 45, 800)
     if explore:
-        assert cycles[:2] == [2, 1]  # the first lagged solve is measured once
-        pattern = [1] * explore + [2]
-        assert cycles[1 : 1 + 3 * len(pattern)] == pattern * 3
-        work = (16 + 1) * explore + (16 + 1 + 45)
-        assert work / (explore + 2) < 0.6 * (16 + 1 + 45) / 2  # beats the previous rule
+        assert cycles[0] == 2  # the first lagged solve is measured once
+        pattern = _backoff_pattern(explore, 64, 6)
+        assert cycles[1 : 1 + len(pattern)] == pattern
+        per_step = sum(16 + (1 if c == 1 else 1 + 45) for c in pattern) / sum(pattern)
+        assert per_step < 1.1 * (16 + 1)  # nearly the optimum, 17 per step
     else:
         assert set(cycles) == {2}
+
+
+def test_refresh_rule_measures_again_often_once_lagging_pays():
+    """The interval between re-measurements returns to EXPLORE_AFTER when a re-measured
+    lagged solve is cheap again (the flips stopped): the rule then keeps the factor."""
+    cs = _LaggedCholeskyCG(4, 4)
+    cs.factor_cost, cs.iteration_cost = 16.0, 1.0
+    steps = [0]
+
+    def its(k):
+        steps[0] += 1
+        return 1 if k == 1 else (45 if steps[0] < 200 else 2)
+
+    cycles = _refresh_cycles(cs, its, 400)
+    assert max(cycles[1:]) == 2  # while the flips lasted, short cycles only
+    assert cs.explore_after == cs.EXPLORE_AFTER
+    assert 400 - sum(cycles) > 100  # the factor is kept through the last 100+ solves
 
 
 def test_refresh_rule_keeps_the_factor_while_lagged_solves_are_cheap():
@@ -465,6 +499,26 @@ def test_refresh_rule_learns_from_a_failed_lagged_solve():
     cs = _LaggedCholeskyCG(4, 4)
     cs.factor_cost, cs.iteration_cost = 16.0, 1.0
     cycles = _refresh_cycles(cs, lambda k: 1 if k == 1 else -100, 200)
-    explore = cs.EXPLORE_AFTER
+    pattern = _backoff_pattern(cs.EXPLORE_AFTER, cs.EXPLORE_MAX, 3)
     assert cycles[0] == 2  # the first lagged solve, which failed
-    assert cycles[1 : 1 + 2 * (explore + 1)] == ([1] * explore + [2]) * 2
+    assert cycles[1 : 1 + len(pattern)] == pattern
+
+
+def test_new_ordering_once_the_worse_fill_has_cost_as_much_as_an_ordering():
+    """Ski rental: the work spent beyond the ordering's own fill (factorisations and CG
+    iterations through the larger factor) is summed; a new ordering is due once it exceeds
+    ORDERING_PRICE factorisations at the ordering's fill."""
+    cs = _LaggedCholeskyCG(4, 4)
+    cs.ORDERING_PRICE = 1.0
+    cs.ordering_cost, cs.ordering_lnz, cs.ordering_excess = 100.0, 10, 0.0
+    assert not cs._ordering_overdue(100.0)  # the ordering's own fill: never due
+    assert not cs._ordering_overdue(199.0)
+    assert cs._ordering_overdue(201.0)
+    cs.ordering_excess = 60.0  # e.g. two factorisations at 130
+    assert not cs._ordering_overdue(139.0) and cs._ordering_overdue(141.0)
+    # iterations through a factor with more entries than at the ordering count too
+    cs.ordering_excess, cs.lnz = 0.0, 15
+    cs.factor_cost, cs.iteration_cost = 1000.0, 1.0
+    cs.start_cycle()
+    cs.want_refresh(2, refresh_iterations=10**6)
+    assert cs.ordering_excess == pytest.approx(2 * cs.SOLVE_ENTRY_UNITS * 5)
