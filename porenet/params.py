@@ -31,6 +31,9 @@ PRESSURE_DROP_RANGE = (1e-9, 1e9)  # Pa
 MAX_DT = 1e6  # s
 MAX_STEADY_TOL = 10.0  # in grain diameters
 MAX_GRAINS_PER_SIDE = 100_000
+#: largest ratio of the grid's sides: Qhull's Delaunay triangulation degenerates in extremely
+#: elongated boxes (4 × 88064 and 4 × 88066 grains failed, 4 × 20000 and 3000 × 3 work)
+MAX_ASPECT_RATIO = 1000
 #: integers are written to TOML, whose integers are signed 64-bit
 MAX_INT = 2**63 - 1
 
@@ -105,6 +108,13 @@ class NetworkParams:
     def __post_init__(self) -> None:
         require_int("network.nx", self.nx, 3, MAX_GRAINS_PER_SIDE)
         require_int("network.ny", self.ny, 3, MAX_GRAINS_PER_SIDE)
+        ratio = self.ny / self.nx
+        require(
+            1.0 / MAX_ASPECT_RATIO <= ratio <= MAX_ASPECT_RATIO,
+            f"network.ny / network.nx = {self.ny}/{self.nx} = {ratio:.6g} is out of range: "
+            f"allowed [1/{MAX_ASPECT_RATIO}, {MAX_ASPECT_RATIO}] (Qhull's Delaunay triangulation "
+            "degenerates in extremely elongated boxes)",
+        )
         require_range("network.porosity", self.porosity, MIN_POROSITY, 1.0, high_open=True)
         require_range("network.disorder", self.disorder, 0.0, 1.0)
         require_int("network.seed", self.seed, 0, MAX_INT)

@@ -61,7 +61,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import Delaunay
 
-from porenet.errors import InputError
+from porenet.errors import InputError, SolverError
 
 #: relative shear applied to x (x + ε·y) before all in-circle decisions (tie-break)
 TIE_BREAK_SHEAR = 1e-7
@@ -215,7 +215,11 @@ def _build_topology(
     key = (i * n + j) * 64 + (s + 32)
     uniq, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
     if np.any(counts > 2):
-        raise RuntimeError("triangulation is not a manifold (an edge bounds > 2 triangles)")
+        raise SolverError(
+            f"the Delaunay triangulation of the {n} grain centres is degenerate: Qhull returned "
+            f"{int(np.sum(counts > 2))} edge(s) bounding more than two pores (seen for extremely "
+            "elongated boxes, e.g. 4 × 88066 grains; 4 × 20000 works): use a box closer to square"
+        )
     e = uniq.shape[0]
     edges = np.empty((e, 2), dtype=np.int64)
     edge_shift = np.empty(e, dtype=np.int64)
@@ -516,7 +520,11 @@ def _assemble(
         edge_side[tri_edges.ravel()] = side.ravel()
         hs = edge_side[hull]
         if np.any(hs == 0):  # cannot happen for a Delaunay triangulation of the mirrored set
-            raise RuntimeError("a boundary edge of a torn layer faces no line")
+            raise SolverError(
+                f"the Delaunay triangulation of the {x.shape[0]} grain centres is degenerate: "
+                "a boundary edge faces no line (Qhull's result is not a Delaunay triangulation "
+                "of the mirrored set; seen for extremely elongated boxes)"
+            )
         prev = np.full(hull.size, -1, dtype=np.int64)
         top, nxt = hs > 0, prev.copy()
     tri = PeriodicTriangulation(
@@ -659,7 +667,10 @@ def triangulate(
         bx, by = vx[:, 2] - vx[:, 0], vy[:, 2] - vy[:, 0]
         cr = ax * by - ay * bx
         if np.any(cr == 0.0):
-            raise RuntimeError("qhull returned a degenerate (zero-area) triangle")
+            raise SolverError(
+                f"the Delaunay triangulation of the {n} grain centres is degenerate: Qhull "
+                "returned a zero-area triangle (grain centres collinear or coincident)"
+            )
         flip = cr < 0
         tg[flip, 1], tg[flip, 2] = tg[flip, 2].copy(), tg[flip, 1].copy()
         ts[flip, 1], ts[flip, 2] = ts[flip, 2].copy(), ts[flip, 1].copy()
@@ -780,24 +791,111 @@ def _quad_tests_reference(
     return det, o0, o1
 
 
-def _incircle_one(px: np.ndarray, y: np.ndarray, lx: float, q: list) -> float:
-    """In-circle determinant of one interior quad (same sign convention as _quad_tests).
-
-    Scalars are read with ``ndarray.item`` (Python floats: much faster than numpy scalars).
-    """
-    a, b, c, d = q
-    x0, y0 = px.item(a), y.item(a)
-    bx = px.item(b) - x0
-    bx -= lx * round(bx / lx)
-    cx = px.item(c) - x0
-    cx -= lx * round(cx / lx)
-    dx = px.item(d) - x0
-    dx -= lx * round(dx / lx)
-    by, cy, dy = y.item(b) - y0, y.item(c) - y0, y.item(d) - y0
+@njit(cache=True)
+def _incircle_kernel(px, y, lx, a, b, c, d):  # pragma: no cover - compiled
+    """In-circle determinant of one interior quad (a, b, c, d) (same sign convention as
+    _quad_tests), the x offsets by minimum image."""
+    x0, y0 = px[a], y[a]
+    bx = px[b] - x0
+    bx -= lx * np.rint(bx / lx)
+    cx = px[c] - x0
+    cx -= lx * np.rint(cx / lx)
+    dx = px[d] - x0
+    dx -= lx * np.rint(dx / lx)
+    by, cy, dy = y[b] - y0, y[c] - y0, y[d] - y0
     o0 = bx * cy - by * cx
     o1 = dx * by - dy * bx
     e2 = cx * dy - cy * dx
     return (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * o1 + (dx * dx + dy * dy) * o0
+
+
+@njit(cache=True)
+def _flip_kernel(e, tris, tri_edges, edges, edge_tri, quad, out):  # pragma: no cover - compiled
+    """Flip interior edge e in place; ``out`` (6) receives the four edges around the new quad
+    (e_ad, e_bc, e_ca, e_db) and the two pores (t0, t1). See :meth:`_Flipper.flip`."""
+    t0, t1 = edge_tri[e, 0], edge_tri[e, 1]
+    a, b, c, d = quad[e, 0], quad[e, 1], quad[e, 2], quad[e, 3]
+    kc = 0
+    while tris[t0, kc] != c:
+        kc += 1
+    kd = 0
+    while tris[t1, kd] != d:
+        kd += 1
+    e_bc, e_ca = tri_edges[t0, (kc + 1) % 3], tri_edges[t0, (kc + 2) % 3]
+    e_ad, e_db = tri_edges[t1, (kd + 1) % 3], tri_edges[t1, (kd + 2) % 3]
+    # quad a, d, b, c (counter-clockwise): new t0 = (a, d, c), new t1 = (d, b, c)
+    tris[t0, 0], tris[t0, 1], tris[t0, 2] = a, d, c
+    tri_edges[t0, 0], tri_edges[t0, 1], tri_edges[t0, 2] = e, e_ca, e_ad
+    tris[t1, 0], tris[t1, 1], tris[t1, 2] = d, b, c
+    tri_edges[t1, 0], tri_edges[t1, 1], tri_edges[t1, 2] = e_bc, e, e_db
+    edges[e, 0], edges[e, 1] = min(c, d), max(c, d)
+    quad[e, 0], quad[e, 1], quad[e, 2], quad[e, 3] = d, c, a, b
+    # e_ad moves from t1 to t0 (opposite vertex c)
+    if edge_tri[e_ad, 0] == t1:
+        edge_tri[e_ad, 0] = t0
+        quad[e_ad, 0], quad[e_ad, 1], quad[e_ad, 2] = a, d, c
+    else:
+        edge_tri[e_ad, 1] = t0
+        quad[e_ad, 3] = c
+    # e_bc moves from t0 to t1 (opposite vertex d)
+    if edge_tri[e_bc, 0] == t0:
+        edge_tri[e_bc, 0] = t1
+        quad[e_bc, 0], quad[e_bc, 1], quad[e_bc, 2] = b, c, d
+    else:
+        edge_tri[e_bc, 1] = t1
+        quad[e_bc, 3] = d
+    # e_ca stays in t0 (opposite vertex now d), e_db stays in t1 (opposite vertex now c)
+    if edge_tri[e_ca, 0] == t0:
+        quad[e_ca, 0], quad[e_ca, 1], quad[e_ca, 2] = c, a, d
+    else:
+        quad[e_ca, 3] = d
+    if edge_tri[e_db, 0] == t1:
+        quad[e_db, 0], quad[e_db, 1], quad[e_db, 2] = d, b, c
+    else:
+        quad[e_db, 3] = c
+    out[0], out[1], out[2], out[3], out[4], out[5] = e_ad, e_bc, e_ca, e_db, t0, t1
+
+
+#: status of :func:`_lawson_kernel`: stack empty, a boundary edge on top, flip budget spent,
+#: stack or log full (drain / grow and call again)
+_LAWSON_DONE, _LAWSON_HULL, _LAWSON_BUDGET, _LAWSON_FULL = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _lawson_kernel(
+    stack, top, px, y, lx, tol, tris, tri_edges, edges, edge_tri, quad, free_e, budget, log
+):  # pragma: no cover - compiled
+    """Lawson's loop over the interior edges on ``stack[:top]`` (last in, first out, as the
+    Python loop it replaces): an edge failing its in-circle test (det < tol) is flipped and
+    the four edges around it pushed. Stops at a boundary edge on top (left on the stack for
+    the caller, which owns the boundary changes), when more than ``budget`` flips were made,
+    or when the stack or the flip log is full. Row k of ``log`` (K, 7) records the k-th flip:
+    the edge and ``out`` of :func:`_flip_kernel`. Returns (top, status, flips logged)."""
+    out = np.empty(6, np.int64)
+    nlog = 0
+    while top > 0:
+        if top + 4 > stack.shape[0] or nlog == log.shape[0]:
+            return top, _LAWSON_FULL, nlog
+        e = stack[top - 1]
+        if free_e[e]:
+            top -= 1
+            continue
+        if edge_tri[e, 1] < 0:
+            return top, _LAWSON_HULL, nlog
+        top -= 1
+        if _incircle_kernel(px, y, lx, quad[e, 0], quad[e, 1], quad[e, 2], quad[e, 3]) >= tol:
+            continue
+        _flip_kernel(e, tris, tri_edges, edges, edge_tri, quad, out)
+        log[nlog, 0] = e
+        for k in range(6):
+            log[nlog, k + 1] = out[k]
+        nlog += 1
+        for k in range(4):
+            stack[top] = out[k]
+            top += 1
+        if nlog > budget:
+            return top, _LAWSON_BUDGET, nlog
+    return top, _LAWSON_DONE, nlog
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -935,53 +1033,29 @@ class _Flipper:
         self.boundary_ops = 0
         self.free_t: set[int] = set()
         self.free_e: set[int] = set()
+        self._out = np.empty(6, dtype=np.int64)
 
     # -- interior edges ---------------------------------------------------------------------
     def flip(self, e: int) -> tuple[int, int, int, int]:
         """Flip interior edge e; return the four edges around the new quad."""
-        tris, tri_edges, edge_tri, quad = self.tris, self.tri_edges, self.edge_tri, self.quad
-        t0, t1 = int(edge_tri[e, 0]), int(edge_tri[e, 1])
-        a, b, c, d = quad[e].tolist()
-        kc = tris[t0].tolist().index(c)
-        kd = tris[t1].tolist().index(d)
-        te0 = tri_edges[t0].tolist()
-        te1 = tri_edges[t1].tolist()
-        e_bc, e_ca = te0[(kc + 1) % 3], te0[(kc + 2) % 3]
-        e_ad, e_db = te1[(kd + 1) % 3], te1[(kd + 2) % 3]
-        # quad a, d, b, c (counter-clockwise): new t0 = (a, d, c), new t1 = (d, b, c)
-        tris[t0] = (a, d, c)
-        tri_edges[t0] = (e, e_ca, e_ad)
-        tris[t1] = (d, b, c)
-        tri_edges[t1] = (e_bc, e, e_db)
-        self.edges[e] = (min(c, d), max(c, d))
-        quad[e] = (d, c, a, b)
-        # e_ad moves from t1 to t0 (opposite vertex c)
-        if edge_tri[e_ad, 0] == t1:
-            edge_tri[e_ad, 0] = t0
-            quad[e_ad, :3] = (a, d, c)
-        else:
-            edge_tri[e_ad, 1] = t0
-            quad[e_ad, 3] = c
-        # e_bc moves from t0 to t1 (opposite vertex d)
-        if edge_tri[e_bc, 0] == t0:
-            edge_tri[e_bc, 0] = t1
-            quad[e_bc, :3] = (b, c, d)
-        else:
-            edge_tri[e_bc, 1] = t1
-            quad[e_bc, 3] = d
-        # e_ca stays in t0 (opposite vertex now d), e_db stays in t1 (opposite vertex now c)
-        if edge_tri[e_ca, 0] == t0:
-            quad[e_ca, :3] = (c, a, d)
-        else:
-            quad[e_ca, 3] = d
-        if edge_tri[e_db, 0] == t1:
-            quad[e_db, :3] = (d, b, c)
-        else:
-            quad[e_db, 3] = c
-        self.count += 1
-        self.touched_edges.update((e, e_ad, e_bc, e_ca, e_db))
-        self.touched_tris.update((t0, t1))
-        return e_ad, e_bc, e_ca, e_db
+        out = self._out
+        _flip_kernel(e, self.tris, self.tri_edges, self.edges, self.edge_tri, self.quad, out)
+        self.record_flips(np.concatenate(([e], out))[None, :])
+        return tuple(out[:4].tolist())
+
+    def record_flips(self, log: np.ndarray) -> None:
+        """Account the flips of ``log`` (rows as in :func:`_lawson_kernel`)."""
+        if log.shape[0]:
+            self.count += log.shape[0]
+            self.touched_edges.update(log[:, :5].ravel().tolist())
+            self.touched_tris.update(log[:, 5:].ravel().tolist())
+
+    def free_edge_mask(self) -> np.ndarray:
+        """Boolean mask of the free edge rows (for the compiled loop)."""
+        mask = np.zeros(self.edges.shape[0], dtype=np.bool_)
+        if self.free_e:
+            mask[list(self.free_e)] = True
+        return mask
 
     # -- boundary chains --------------------------------------------------------------------
     def build_chains(self) -> None:
@@ -1266,33 +1340,50 @@ def _repair(
         if inv_q.size:
             return _fallback(p, tri, "inverted")
     # 2. Lawson: fix every edge failing its local Delaunay test, re-test the neighbourhood
-    stack = bad_q.tolist() + tri.hull[bad_h].tolist()
-    while stack:
-        e = stack.pop()
-        if e in fl.free_e:
+    #    (interior edges in a compiled loop; it hands boundary edges back to this one)
+    initial = np.concatenate((bad_q, tri.hull[bad_h])).astype(np.int64)
+    stack = np.empty(max(1024, 2 * initial.size), dtype=np.int64)
+    stack[: initial.size] = initial
+    top = initial.size
+    log = np.empty((256, 7), dtype=np.int64)
+    free = fl.free_edge_mask()
+    while True:
+        top, status, nlog = _lawson_kernel(
+            stack, top, px, y, lx, tol, fl.tris, fl.tri_edges, fl.edges, fl.edge_tri, fl.quad,
+            free, max_ops - fl.count - fl.boundary_ops, log,
+        )  # fmt: skip
+        fl.record_flips(log[:nlog])
+        if status == _LAWSON_DONE:
+            break
+        if status == _LAWSON_BUDGET:
+            return _fallback(p, tri, "max_ops")
+        if status == _LAWSON_FULL:
+            if top + 4 > stack.size:
+                stack = np.concatenate((stack, np.empty_like(stack)))
             continue
-        if fl.edge_tri[e, 1] >= 0:
-            if _incircle_one(px, y, lx, fl.quad[e].tolist()) >= tol:
-                continue
-            stack.extend(fl.flip(e))
+        top -= 1  # _LAWSON_HULL: a boundary edge on top
+        e = int(stack[top])
+        if not fl.chains_built:
+            fl.build_chains()
+        a, b, k = fl.quad[e, :3].tolist()
+        f = fl.top[e]
+        if _hull_det(px, y, lx, a, b, y2[f], k) < tol:
+            todo = fl.insert(e)
         else:
-            if not fl.chains_built:
-                fl.build_chains()
-            a, b, k = fl.quad[e, :3].tolist()
-            f = fl.top[e]
-            if _hull_det(px, y, lx, a, b, y2[f], k) < tol:
-                todo = fl.insert(e)
+            pv, nx = fl.neighbours(e)
+            if _hull_det(px, y, lx, a, b, y2[f], pv, via_a=True) < tol:
+                todo = fl.remove(fl.end[(a, f)], e, px, y, lx)
+            elif _hull_det(px, y, lx, a, b, y2[f], nx) < tol:
+                todo = fl.remove(e, fl.start[(b, f)], px, y, lx)
             else:
-                pv, nx = fl.neighbours(e)
-                if _hull_det(px, y, lx, a, b, y2[f], pv, via_a=True) < tol:
-                    todo = fl.remove(fl.end[(a, f)], e, px, y, lx)
-                elif _hull_det(px, y, lx, a, b, y2[f], nx) < tol:
-                    todo = fl.remove(e, fl.start[(b, f)], px, y, lx)
-                else:
-                    continue
-            if todo is None:
-                return _fallback(p, tri, "nonlocal")
-            stack.extend(todo)
+                continue
+        if todo is None:
+            return _fallback(p, tri, "nonlocal")
+        if top + len(todo) > stack.size:
+            stack = np.concatenate((stack, np.empty_like(stack)))
+        stack[top : top + len(todo)] = todo
+        top += len(todo)
+        free = fl.free_edge_mask()  # a boundary change frees or takes edge rows
         if fl.count + fl.boundary_ops > max_ops:
             return _fallback(p, tri, "max_ops")
     n_changes = fl.count + fl.boundary_ops

@@ -134,3 +134,17 @@ def test_random_set_values_exit_0_or_2_never_a_traceback(items):
     if status == 2:
         lines = text.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), text
+
+
+def test_extremely_elongated_grids_are_refused_with_the_allowed_range():
+    """4 × 88066 grains made Qhull return a non-manifold triangulation (found by the random
+    --set test): the ratio of the sides is bounded, with the range in the message."""
+    from porenet.params import MAX_ASPECT_RATIO, NetworkParams
+
+    NetworkParams(nx=4, ny=4 * MAX_ASPECT_RATIO)
+    NetworkParams(nx=3 * MAX_ASPECT_RATIO, ny=3)
+    for nx, ny in ((4, 88066), (4001, 4)):
+        with pytest.raises(
+            InputError, match=r"network.ny / network.nx = .* allowed \[1/1000, 1000\]"
+        ):
+            NetworkParams(nx=nx, ny=ny)

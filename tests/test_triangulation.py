@@ -516,3 +516,15 @@ def test_quad_kernel_equals_the_numpy_reference(case):
         ref = _quad_tests_reference(p[:, 0], p[:, 1], inc)
         for a, b in zip(got, ref, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_a_non_manifold_qhull_result_is_a_clear_solver_error():
+    """Qhull can return an edge bounding three triangles for extremely elongated boxes
+    (4 × 88066 grains, found by the random --set test); that is a one-line SolverError
+    (exit status 2 in the CLI), not a RuntimeError traceback."""
+    from porenet.errors import SolverError
+    from porenet.triangulation import _build_topology
+
+    tris = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]], dtype=np.int64)
+    with pytest.raises(SolverError, match=r"5 grain centres is degenerate: .* 1 edge\(s\)"):
+        _build_topology(tris, np.zeros_like(tris), 5)
