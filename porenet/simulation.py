@@ -222,8 +222,9 @@ class Simulation:
             measure=float(measure),
             flips=int(flips),
         )
-        for key, value in zip(SERIES, (st.step, st.time, *dataclasses.astuple(diag)), strict=True):
-            self.series[key].append(value)
+        row = (st.step, st.time, dt, diag.kappa_over_kappa0, diag.mean_speed, diag.contacts)
+        for key, value in zip(SERIES, (*row, diag.measure, diag.flips), strict=True):
+            self.series[key].append(value)  # (dataclasses.astuple deep-copies: 30 µs a step)
         t6 = time.perf_counter()
         self.timings["drag"] += t4 - t3
         self.timings["contacts"] += t5 - t4
