@@ -124,8 +124,12 @@ def fit(rows: list[dict]) -> dict:
     t_f = np.array([r["numeric_ms"] + r["analysis_ms"] for r in rows]) * 1e-3
     t_i = np.array([r["iteration_ms"] for r in rows]) * 1e-3
     # relative least squares: the small systems matter as much as the large ones
-    (alpha, beta), *_ = np.linalg.lstsq(np.c_[flops, lnz] / t_f[:, None], np.ones(len(rows)))
-    (gamma, delta), *_ = np.linalg.lstsq(np.c_[lnz, mn] / t_i[:, None], np.ones(len(rows)))
+    (alpha, beta), *_ = np.linalg.lstsq(
+        np.c_[flops, lnz] / t_f[:, None], np.ones(len(rows)), rcond=None
+    )
+    (gamma, delta), *_ = np.linalg.lstsq(
+        np.c_[lnz, mn] / t_i[:, None], np.ones(len(rows)), rcond=None
+    )
     return {
         "ns_per_flop": alpha * 1e9,
         "factor_entry_units": beta / alpha,
