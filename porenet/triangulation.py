@@ -830,30 +830,25 @@ def _flip_kernel(e, tris, tri_edges, edges, edge_tri, quad, out):  # pragma: no 
     tri_edges[t1, 0], tri_edges[t1, 1], tri_edges[t1, 2] = e_bc, e, e_db
     edges[e, 0], edges[e, 1] = min(c, d), max(c, d)
     quad[e, 0], quad[e, 1], quad[e, 2], quad[e, 3] = d, c, a, b
-    # e_ad moves from t1 to t0 (opposite vertex c)
-    if edge_tri[e_ad, 0] == t1:
-        edge_tri[e_ad, 0] = t0
-        quad[e_ad, 0], quad[e_ad, 1], quad[e_ad, 2] = a, d, c
-    else:
-        edge_tri[e_ad, 1] = t0
-        quad[e_ad, 3] = c
-    # e_bc moves from t0 to t1 (opposite vertex d)
-    if edge_tri[e_bc, 0] == t0:
-        edge_tri[e_bc, 0] = t1
-        quad[e_bc, 0], quad[e_bc, 1], quad[e_bc, 2] = b, c, d
-    else:
-        edge_tri[e_bc, 1] = t1
-        quad[e_bc, 3] = d
+    # e_ad moves from t1 to t0 (opposite vertex c), e_bc from t0 to t1 (opposite vertex d);
     # e_ca stays in t0 (opposite vertex now d), e_db stays in t1 (opposite vertex now c)
-    if edge_tri[e_ca, 0] == t0:
-        quad[e_ca, 0], quad[e_ca, 1], quad[e_ca, 2] = c, a, d
-    else:
-        quad[e_ca, 3] = d
-    if edge_tri[e_db, 0] == t1:
-        quad[e_db, 0], quad[e_db, 1], quad[e_db, 2] = d, b, c
-    else:
-        quad[e_db, 3] = c
+    _reattach(edge_tri, quad, e_ad, t1, t0, a, d, c)
+    _reattach(edge_tri, quad, e_bc, t0, t1, b, c, d)
+    _reattach(edge_tri, quad, e_ca, t0, t0, c, a, d)
+    _reattach(edge_tri, quad, e_db, t1, t1, d, b, c)
     out[0], out[1], out[2], out[3], out[4], out[5] = e_ad, e_bc, e_ca, e_db, t0, t1
+
+
+@njit(cache=True)
+def _reattach(edge_tri, quad, g, t_old, t_new, u, v, w):  # pragma: no cover - compiled
+    """Edge g bounds pore t_new instead of t_old (or still t_old = t_new), whose vertices are
+    (u, v, w) with w opposite g: the pore and its quad entries, on g's side of t_old."""
+    if edge_tri[g, 0] == t_old:
+        edge_tri[g, 0] = t_new
+        quad[g, 0], quad[g, 1], quad[g, 2] = u, v, w
+    else:
+        edge_tri[g, 1] = t_new
+        quad[g, 3] = w
 
 
 #: status of :func:`_lawson_kernel`: stack empty, a boundary edge on top, flip budget spent,
