@@ -851,6 +851,9 @@ def _reattach(edge_tri, quad, g, t_old, t_new, u, v, w):  # pragma: no cover - c
         quad[g, 3] = w
 
 
+#: initial capacities of the compiled Lawson loop's stack and flip log (both grow or drain)
+_LAWSON_STACK, _LAWSON_LOG = 1024, 256
+
 #: status of :func:`_lawson_kernel`: stack empty, a boundary edge on top, flip budget spent,
 #: stack or log full (drain / grow and call again)
 _LAWSON_DONE, _LAWSON_HULL, _LAWSON_BUDGET, _LAWSON_FULL = 0, 1, 2, 3
@@ -1337,10 +1340,10 @@ def _repair(
     # 2. Lawson: fix every edge failing its local Delaunay test, re-test the neighbourhood
     #    (interior edges in a compiled loop; it hands boundary edges back to this one)
     initial = np.concatenate((bad_q, tri.hull[bad_h])).astype(np.int64)
-    stack = np.empty(max(1024, 2 * initial.size), dtype=np.int64)
+    stack = np.empty(max(_LAWSON_STACK, 2 * initial.size), dtype=np.int64)
     stack[: initial.size] = initial
     top = initial.size
-    log = np.empty((256, 7), dtype=np.int64)
+    log = np.empty((_LAWSON_LOG, 7), dtype=np.int64)
     free = fl.free_edge_mask()
     while True:
         top, status, nlog = _lawson_kernel(

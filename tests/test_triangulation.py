@@ -257,6 +257,34 @@ def test_repair_equals_full_over_a_long_run():
     assert fallbacks <= 5
 
 
+def test_repair_with_a_tiny_stack_and_flip_log_gives_the_same_triangulation(monkeypatch):
+    """The compiled Lawson loop hands back a full stack (grown) and a full flip log (drained)
+    and is called again: with capacities 1 and 1 every step takes those paths, and the result
+    is the same, array for array, as with the default capacities."""
+    import porenet.triangulation as triangulation
+
+    def run() -> list:
+        pos, lx, ly = rrn(10, 10, seed=5)
+        rng = np.random.default_rng(7)
+        tri, out = triangulate(pos, lx, ly, 0.0), []
+        for _ in range(40):
+            pos = pos + rng.normal(0.0, 0.01 * lx / 10, pos.shape)
+            pos[:, 0] = np.mod(pos[:, 0], lx)
+            tri, n = repair(tri, pos)
+            out.append((n, tri.triangles.copy(), tri.edges.copy(), tri.edge_quad.copy()))
+        return out
+
+    reference = run()
+    monkeypatch.setattr(triangulation, "_LAWSON_STACK", 1)
+    monkeypatch.setattr(triangulation, "_LAWSON_LOG", 1)
+    small = run()
+    assert sum(n for n, *_ in reference) > 40  # flips happen
+    for a, b in zip(reference, small, strict=True):
+        assert a[0] == b[0]
+        for x, y in zip(a[1:], b[1:], strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
 def test_repair_with_large_steps_falls_back_and_stays_correct():
     FALLBACK_COUNTS.clear()
     flips, fallbacks = random_run(seed=2, steps=60, amplitude=0.1)
