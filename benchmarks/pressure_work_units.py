@@ -84,12 +84,17 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
 
     t_sym = best(analysis, repeat)
     t_num = best(numeric, repeat)
-    # a factor of a perturbed matrix, so that CG takes its 8 iterations
+    # a factor of a perturbed matrix, so that CG takes its 8 iterations: the internal
+    # conductances scaled down by up to 30 % (the diagonal kept: still diagonally dominant,
+    # so positive definite)
     gi = cs.gi.copy()
     rng = np.random.default_rng(0)
-    cs.gi[: cs.m] *= 1.0 + 0.3 * rng.random(cs.m)
+    cs.gi[: cs.m] *= 1.0 - 0.3 * rng.random(cs.m)
     cs._permute()
-    numeric()
+    status = _k.numeric_cholesky(
+        cs.cp, cs.ci, cs.cx, cs.parent, cs.lp, cs.li, cs.lx, cs.y, w[0, :n], w[1, :n], w[2, :n]
+    )
+    assert status == 0, f"perturbed factorisation failed at pivot {status - 1}"
     _k.inverse_diagonal(cs.lp, cs.lx, cs.dinv)
     cs.gi[:] = gi
     r, z, pv, q = cs.work_f

@@ -372,14 +372,17 @@ class _LaggedCholeskyCG:
     EXPLORE_AFTER = 16
     EXPLORE_MAX = 256
     #: the price of a new fill-reducing ordering, in factorisations at the ordering's own fill
-    #: (measured at 40×40: AMD with its graph 1.5 ms, a factorisation with fresh AMD 1.2–1.3 ms)
+    #: (measured at 40×40: AMD with its graph 1.5–2.4 ms, a factorisation with its analysis at
+    #: fresh fill 1.5–1.9 ms)
     ORDERING_PRICE = 1.0
     #: work units (flops of the numeric factorisation) per factor entry: in the factorisation
     #: with its symbolic analysis, in one CG iteration (two triangular sweeps), and per pore
     #: and internal throat in one CG iteration (product, updates, dots); measured by
     #: benchmarks/pressure_work_units.py
-    #: (2026-12-18: 0.76 ns per flop; 27, 5.7 and 1.2 flops' time; misfit ≤ 7 % over 3 k–20 k
-    #: pores). Before, 8, 2 and 2–6 were assumed, which priced an iteration at half its time.
+    #: (2026-12-18, three fits: 0.68–0.76 ns per flop; 27–32, 5.7–6.2 and 1.2–3.8 flops' time,
+    #: the last poorly determined and ≤ 12 % of an iteration at 40×40; these constants are the
+    #: first fit, misfit ≤ 7 % over 3 k–20 k pores, ≤ 11 % against the stored one). Before,
+    #: 8, 2 and 2–6 were assumed, which priced an iteration at half its time.
     FACTOR_ENTRY_UNITS = 27.0
     SOLVE_ENTRY_UNITS = 5.7
     VECTOR_UNITS = 1.2
@@ -506,17 +509,17 @@ class _LaggedCholeskyCG:
             lnz, flops = _k.symbolic_cholesky(
                 self.cp, self.ci, self.parent, self.colcount, self.lp, self.work_i[0]
             )
-            if self._ordering_overdue(float(flops) + 8.0 * lnz):
+            if self._ordering_overdue(self._factor_cost(lnz, flops)):
                 lnz, flops = self._order()
             self.lnz = int(lnz)
             if self.li.size < lnz:
                 cap = int(1.2 * lnz)
                 self.li = np.empty(cap, np.int32)  # 4-byte rows: less memory traffic per solve
                 self.lx = np.empty(cap, np.float64)
-            self.factor_cost = float(flops) + self.FACTOR_ENTRY_UNITS * lnz
+            self.factor_cost = self._factor_cost(lnz, flops)
             self.iteration_cost = self.SOLVE_ENTRY_UNITS * lnz + self.VECTOR_UNITS * (self.m + n)
             self.symbolic_valid = True
-        self.ordering_excess += self.factor_cost - self.ordering_cost
+        self._add_ordering_excess(self.factor_cost - self.ordering_cost)
         w = self.work_i
         status = _k.numeric_cholesky(
             self.cp,
@@ -564,10 +567,20 @@ class _LaggedCholeskyCG:
             self.cp, self.ci, self.parent, self.colcount, self.lp, self.work_i[0]
         )
         self.ordering_lnz = int(lnz)
-        self.ordering_cost = float(flops) + self.FACTOR_ENTRY_UNITS * lnz
+        self.ordering_cost = self._factor_cost(lnz, flops)
         self.ordering_excess = 0.0
         self.symbolic_valid = False
         return lnz, flops
+
+    def _factor_cost(self, lnz: float, flops: float) -> float:
+        """Work units of a factorisation with nnz(L) = ``lnz`` and Σc² = ``flops``."""
+        return float(flops) + self.FACTOR_ENTRY_UNITS * float(lnz)
+
+    def _add_ordering_excess(self, work: float) -> None:
+        """Account work spent beyond (or, if negative, saved against) the ordering's own fill;
+        the total never goes below zero, so a stretch of lower fill (pores lost at a line,
+        lucky flips) does not build up credit that would delay a needed ordering."""
+        self.ordering_excess = max(0.0, self.ordering_excess + work)
 
     def _ordering_overdue(self, factor_cost: float) -> bool:
         """Whether to order anew before a factorisation of cost ``factor_cost`` with the
@@ -614,7 +627,7 @@ class _LaggedCholeskyCG:
         """Account one solve of ``its`` iterations; True when the factor should be rebuilt."""
         self.cycle_solves += 1
         marginal = its * self.iteration_cost
-        self.ordering_excess += its * self.SOLVE_ENTRY_UNITS * (self.lnz - self.ordering_lnz)
+        self._add_ordering_excess(its * self.SOLVE_ENTRY_UNITS * (self.lnz - self.ordering_lnz))
         self.cycle_cost += marginal
         predicted = marginal
         if self.cycle_solves == 1 and self.first_lagged_its is not None:

@@ -896,6 +896,58 @@ def _lawson_kernel(
     return top, _LAWSON_DONE, nlog
 
 
+def _lawson_reference(
+    stack: list, px: np.ndarray, y: np.ndarray, lx: float, tol: float, arrays: tuple, free_e: set
+) -> tuple[list, int, list]:
+    """Plain-Python statement of :func:`_lawson_kernel` (its reference; unbounded stack and
+    log, no budget): ``arrays`` = (tris, tri_edges, edges, edge_tri, quad), changed in place.
+    Returns (stack, status, log) with status _LAWSON_DONE or _LAWSON_HULL."""
+    tris, tri_edges, edges, edge_tri, quad = arrays
+    log = []
+    while stack:
+        e = stack[-1]
+        if e in free_e:
+            stack.pop()
+            continue
+        if edge_tri[e, 1] < 0:
+            return stack, _LAWSON_HULL, log
+        stack.pop()
+        a, b, c, d = quad[e].tolist()
+        x0, y0 = px.item(a), y.item(a)
+        bx, cx, dx = (px.item(v) - x0 for v in (b, c, d))
+        bx, cx, dx = (u - lx * round(u / lx) for u in (bx, cx, dx))
+        by, cy, dy = y.item(b) - y0, y.item(c) - y0, y.item(d) - y0
+        o0 = bx * cy - by * cx
+        o1 = dx * by - dy * bx
+        e2 = cx * dy - cy * dx
+        if (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * o1 + (dx * dx + dy * dy) * o0 >= tol:
+            continue
+        # the flip: quad a, d, b, c (counter-clockwise): new t0 = (a, d, c), new t1 = (d, b, c)
+        t0, t1 = int(edge_tri[e, 0]), int(edge_tri[e, 1])
+        kc, kd = tris[t0].tolist().index(c), tris[t1].tolist().index(d)
+        te0, te1 = tri_edges[t0].tolist(), tri_edges[t1].tolist()
+        e_bc, e_ca = te0[(kc + 1) % 3], te0[(kc + 2) % 3]
+        e_ad, e_db = te1[(kd + 1) % 3], te1[(kd + 2) % 3]
+        tris[t0], tri_edges[t0] = (a, d, c), (e, e_ca, e_ad)
+        tris[t1], tri_edges[t1] = (d, b, c), (e_bc, e, e_db)
+        edges[e], quad[e] = (min(c, d), max(c, d)), (d, c, a, b)
+        for g, t_old, t_new, pore in (
+            (e_ad, t1, t0, (a, d, c)),
+            (e_bc, t0, t1, (b, c, d)),
+            (e_ca, t0, t0, (c, a, d)),
+            (e_db, t1, t1, (d, b, c)),
+        ):
+            if edge_tri[g, 0] == t_old:
+                edge_tri[g, 0] = t_new
+                quad[g, :3] = pore
+            else:
+                edge_tri[g, 1] = t_new
+                quad[g, 3] = pore[2]
+        log.append((e, e_ad, e_bc, e_ca, e_db, t0, t1))
+        stack.extend((e_ad, e_bc, e_ca, e_db))
+    return stack, _LAWSON_DONE, log
+
+
 _EMPTY = np.zeros(0, dtype=np.int64)
 
 #: number of :func:`repair` calls that fell back to :func:`triangulate`, by reason (process-wide

@@ -371,9 +371,10 @@ def test_compiled_solver_keeps_its_factor_and_ordering_when_pores_come_and_go(ru
     assert len(sizes) == 3
     resizes = sum(a[2] != b[2] for a, b in zip(sequence, sequence[1:], strict=False))
     assert resizes == 30
-    # a resize does not force an ordering (one at the start; at most one more, when the work
-    # lost to the worse fill has paid for it, see _ordering_overdue)
-    assert fast.stats["orderings"] <= 2
+    # a resize does not force an ordering (a new solver per size ordered at every one of the
+    # 30; here one at the start, and a few more when the work lost to the worse fill of the
+    # extended ordering has paid for them, see _ordering_overdue)
+    assert fast.stats["orderings"] <= resizes // 5
     assert fast.stats["pc_builds"] < len(sequence)
 
 
@@ -522,3 +523,25 @@ def test_new_ordering_once_the_worse_fill_has_cost_as_much_as_an_ordering():
     cs.start_cycle()
     cs.want_refresh(2, refresh_iterations=10**6)
     assert cs.ordering_excess == pytest.approx(2 * cs.SOLVE_ENTRY_UNITS * 5)
+
+
+@requires_petsc
+def test_the_ordering_check_prices_a_factorisation_as_the_solver_does(run_sequence, monkeypatch):
+    """The factorisation offered to the ski-rental check costs what ``factor_cost`` says (the
+    same work units): right after an ordering, a new analysis of the same matrix is not
+    overdue and adds nothing to the excess."""
+    sim, seq = run_sequence
+    th, g, n = networks(sim, seq)[0]
+    s = PressureSolver("petsc")
+    s.solve(th, g, n, 1000.0, 0.0, sim.lx, sim.ly, sim.diameter, 1e-3)
+    cs = s._compiled
+    assert cs.orderings == 1 and cs.ordering_excess == 0.0
+    offered = []
+    real = cs._ordering_overdue
+    monkeypatch.setattr(cs, "_ordering_overdue", lambda f: offered.append(f) or real(f))
+    cs.symbolic_valid = False
+    cs.refresh()
+    assert offered == [cs.factor_cost] and cs.factor_cost == cs.ordering_cost
+    assert cs.orderings == 1 and cs.ordering_excess == 0.0
+    cs._add_ordering_excess(-1e9)  # lower fill saves nothing up
+    assert cs.ordering_excess == 0.0

@@ -548,11 +548,69 @@ def test_quad_kernel_equals_the_numpy_reference(case):
 
 def test_a_non_manifold_qhull_result_is_a_clear_solver_error():
     """Qhull can return an edge bounding three triangles for extremely elongated boxes
-    (4 × 88066 grains, found by the random --set test); that is a one-line SolverError
-    (exit status 2 in the CLI), not a RuntimeError traceback."""
+    (4 × 88066 grains, found by the random --set test; such grids are now refused up front);
+    should it happen, it is a one-line SolverError (exit status 3 in the CLI), not a
+    RuntimeError traceback."""
     from porenet.errors import SolverError
     from porenet.triangulation import _build_topology
 
     tris = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]], dtype=np.int64)
     with pytest.raises(SolverError, match=r"5 grain centres is degenerate: .* 1 edge\(s\)"):
         _build_topology(tris, np.zeros_like(tris), 5)
+
+
+def test_compiled_lawson_loop_equals_its_python_reference():
+    """_lawson_kernel against _lawson_reference (the Python loop it replaced, with Python's
+    round) from the same failing edges after random moves: the same flips in the same order,
+    the same arrays bit for bit, and the same boundary edge handed back."""
+    from porenet.triangulation import (
+        _LAWSON_DONE,
+        INCIRCLE_RTOL,
+        TIE_BREAK_SHEAR,
+        _certify,
+        _Flipper,
+        _lawson_kernel,
+        _lawson_reference,
+    )
+
+    checked = flips = hull = 0
+    for seed in range(6):
+        pos, lx, ly = rrn(12, 12, seed=seed)
+        rng = np.random.default_rng(seed)
+        tri = triangulate(pos, lx, ly, 0.0)
+        for _ in range(25):
+            new = pos + rng.normal(0.0, 0.02 * lx / 12, pos.shape)
+            new[:, 0] = np.mod(new[:, 0], lx)
+            new[:, 1] = np.clip(new[:, 1], 0.6 * D, ly - 0.6 * D)
+            inc = tri._inc
+            if inc is not None and np.abs(new[:, 0] - inc.ref_x).max() <= 0.5 * lx:
+                px = new[:, 0] + TIE_BREAK_SHEAR * new[:, 1]
+                y = np.ascontiguousarray(new[:, 1])
+                ok, bad_q, inv_q, bad_h, _ = _certify(px, y, inc)
+                if ok and inv_q.size == 0 and bad_q.size:
+                    tol = -INCIRCLE_RTOL * inc.s4
+                    start = np.concatenate((bad_q, tri.hull[bad_h])).astype(np.int64)
+                    a, b = _Flipper(tri), _Flipper(tri)
+                    stack = np.empty(4 * start.size + 4 * 4096, dtype=np.int64)
+                    stack[: start.size] = start
+                    log = np.empty((4096, 7), dtype=np.int64)
+                    top, status, nlog = _lawson_kernel(
+                        stack, start.size, px, y, lx, tol, a.tris, a.tri_edges, a.edges,
+                        a.edge_tri, a.quad, np.zeros(a.edges.shape[0], np.bool_), 10**9, log,
+                    )  # fmt: skip
+                    arrays = (b.tris, b.tri_edges, b.edges, b.edge_tri, b.quad)
+                    rstack, rstatus, rlog = _lawson_reference(
+                        start.tolist(), px, y, lx, tol, arrays, set()
+                    )
+                    assert status == rstatus and stack[:top].tolist() == rstack
+                    assert log[:nlog].tolist() == [list(r) for r in rlog]
+                    for u, v in zip(
+                        (a.tris, a.tri_edges, a.edges, a.edge_tri, a.quad), arrays, strict=True
+                    ):
+                        np.testing.assert_array_equal(u, v)
+                    checked += 1
+                    flips += nlog
+                    hull += status != _LAWSON_DONE
+            pos = new
+            tri, _ = repair(tri, pos)
+    assert checked > 50 and flips > 100 and hull > 0  # both exits are exercised
