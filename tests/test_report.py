@@ -220,3 +220,25 @@ def test_union_length_counts_overlaps_once():
     assert union_length([]) == 0.0
     assert union_length([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0), (5.5, 5.7)]) == 4.0
     assert union_length([(4.0, 5.0), (0.0, 10.0)]) == 10.0
+
+
+def test_kappa_fit_scales_its_errors_when_the_model_misfits_the_means():
+    """χ²/dof > 1: the errors of a, b and the divergence porosity grow by √(χ²/dof); data the
+    model fits within their errors keep the errors of the weighted fit."""
+    import numpy as np
+
+    from porenet.analysis import fit_inverse_log, inverse_log_model
+    from verification.report import kappa_fit
+
+    phi = np.linspace(0.57, 0.80, 9)
+    exact = inverse_log_model(phi, -0.1, -0.6)
+    sigma = 0.01 * exact
+    kick = np.where(np.arange(9) % 2, 1.0, -1.0) * 0.05 * exact  # 5× the errors
+    raw = fit_inverse_log(phi, exact + kick, sigma=sigma)
+    scaled = kappa_fit(phi, exact + kick, sigma)
+    assert raw.chi2_reduced > 1.0 and not scaled.absolute_sigma
+    ratio = np.sqrt(raw.chi2_reduced)
+    assert scaled.a_err == pytest.approx(raw.a_err * ratio)
+    assert scaled.phi_divergence_err == pytest.approx(raw.phi_divergence_err * ratio)
+    good = kappa_fit(phi, exact + 0.1 * kick, sigma)
+    assert good.absolute_sigma and good.chi2_reduced <= 1.0

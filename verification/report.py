@@ -639,7 +639,7 @@ def build_report(
     kmean = np.array([kstats[p]["kappa_ratio_mean"] for p in preset.porosities])
     kse = np.array([kstats[p]["kappa_ratio_se"] for p in preset.porosities])
     sigma = kse if np.all(np.isfinite(kse)) and np.all(kse > 0) else None
-    fit = fit_inverse_log(phis, kmean, sigma=sigma)
+    fit = kappa_fit(phis, kmean, sigma)
 
     # 3. figures --------------------------------------------------------------------------------
     from porenet.network import render_run
@@ -820,6 +820,7 @@ def build_report(
             "phi_divergence": fit.phi_divergence,
             "phi_divergence_err": fit.phi_divergence_err,
             "chi2_reduced": fit.chi2_reduced,
+            "errors_scaled_by_chi2": not fit.absolute_sigma,
             "method": fit.method,
         },
         "sensitivity": {str(p): rows for p, rows in sens_by_phi.items()},
@@ -1174,7 +1175,8 @@ def _markdown(r: ReportData) -> str:
         "## Comparison with the paper",
         "",
         "Every statement the paper makes in numbers, beside ours (angle errors: bootstrap "
-        "spread of the peak over the realizations; a, b: standard errors of the weighted fit; "
+        "spread of the peak over the realizations; a, b: standard errors of the weighted fit, "
+        "scaled by √(χ²/dof) when the model misfits the means beyond their errors; "
         "steps: mean ± s.e. over the steady runs):",
         "",
         _md_table(
@@ -1443,13 +1445,33 @@ def _shape_discussion(comparison: list[dict]) -> str | None:
     return " ".join(text) or None
 
 
+def kappa_fit(phis: np.ndarray, kmean: np.ndarray, sigma: np.ndarray | None):
+    """The weighted fit of κ/κ0 = (a + b ln φ)⁻¹ to the per-porosity means. When the model
+    misfits them beyond their standard errors (χ²/dof > 1) the errors of a, b and the
+    divergence porosity are scaled by √(χ²/dof): the three sets of paper-preset main runs
+    (five realizations each) gave divergence porosities 0.853, 0.856, 0.836 with unscaled
+    errors of 0.0012–0.0016 at χ²/dof = 40–91."""
+    fit = fit_inverse_log(phis, kmean, sigma=sigma)
+    if sigma is not None and fit.chi2_reduced > 1.0:
+        fit = fit_inverse_log(phis, kmean, sigma=sigma, absolute_sigma=False)
+    return fit
+
+
 def _fit_discussion(fit) -> str:
     """a, b and the divergence porosity against the paper's, with what a κ0 factor explains."""
     ca, cb = PAPER["a"] / fit.a, PAPER["b"] / fit.b
     phi_paper = float(np.exp(-PAPER["a"] / PAPER["b"]))
     text = (
         f"Fit: a = {fit.a:.3g} ± {fit.a_err:.2g} and b = {fit.b:.3g} ± {fit.b_err:.2g} against "
-        f"the paper's {PAPER['a']} and {PAPER['b']}. A different normalisation κ0 (the "
+        f"the paper's {PAPER['a']} and {PAPER['b']} (χ²/dof = {fit.chi2_reduced:.3g} of the "
+        "weighted fit to the per-porosity means"
+        + (
+            ": the form (a + b ln φ)⁻¹ misfits our κ(φ) beyond the means' errors, and the errors "
+            "given are scaled by √(χ²/dof))."
+            if not fit.absolute_sigma
+            else ")."
+        )
+        + " A different normalisation κ0 (the "
         "permeability of the empty cell, which sets every conductance's scale) multiplies a and "
         "b by one common factor and leaves the divergence porosity exp(−a/b) unchanged; the "
         f"paper's a and b are {ca:.2f} and {cb:.2f} times ours. The divergence porosity, free "
