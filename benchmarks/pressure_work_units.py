@@ -77,8 +77,8 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
 
     lnz, flops = analysis()
 
-    def numeric():
-        _k.numeric_cholesky(
+    def numeric() -> int:
+        return _k.numeric_cholesky(
             cs.cp, cs.ci, cs.cx, cs.parent, cs.lp, cs.li, cs.lx, cs.y, w[0, :n], w[1, :n], w[2, :n]
         )
 
@@ -91,9 +91,7 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
     rng = np.random.default_rng(0)
     cs.gi[: cs.m] *= 1.0 - 0.3 * rng.random(cs.m)
     cs._permute()
-    status = _k.numeric_cholesky(
-        cs.cp, cs.ci, cs.cx, cs.parent, cs.lp, cs.li, cs.lx, cs.y, w[0, :n], w[1, :n], w[2, :n]
-    )
+    status = numeric()
     assert status == 0, f"perturbed factorisation failed at pivot {status - 1}"
     _k.inverse_diagonal(cs.lp, cs.lx, cs.dinv)
     cs.gi[:] = gi
