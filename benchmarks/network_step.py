@@ -11,7 +11,9 @@ both rules, in the free phase (the first ``--steps`` steps from the lattice, φ 
 in the jammed phase (from ``benchmarks/data/jammed_40x40_phi057.npz``: a φ = 0.57 layer after
 5000 stop-rule steps) and in the late phase of a φ = 0.80 run (``late_40x40_phi080.npz``, also
 on the full re-triangulation path as a baseline; free and late phases also with the pressure
-solver of commit ``BASELINE_FLOW``, ``flow = "0b561ef"``), with the split per step
+solver of commit ``BASELINE_FLOW``, ``flow = "0b561ef"``; and the stop rule in all three phases
+with the flow kernels of commit ``BASELINE_KERNELS``, interleaved with the current ones in
+chunks of 50 steps, which must give the same positions bit for bit), with the split per step
 (triangulation, throats, pressure, drag, contacts, bookkeeping) and the contact step alone
 (one step's inputs replayed, so the rest of the step does not evict its data from the
 caches). Tables are printed and stored in benchmarks/results/*.json.
@@ -30,7 +32,9 @@ from pathlib import Path
 import numpy as np
 from pressure_solve import load_baseline
 
+import porenet.flow
 import porenet.simulation as simulation
+import porenet.throats
 from porenet.io import git_commit, versions, write_npz_atomic
 from porenet.params import SimulationConfig
 from porenet.simulation import NetworkState, Simulation
@@ -43,6 +47,11 @@ LATE = HERE / "data" / "late_40x40_phi080.npz"
 #: the pressure solver before the cost-based ordering, the calibrated work units and the
 #: back-off of the re-measurements (issue 10, 2026-12-18, third session)
 BASELINE_FLOW = "0b561ef"
+#: the compiled flow kernels before their hot loops indexed with unsigned integers (issue 10,
+#: 2026-12-20): the same arithmetic, so the two runs must agree bit for bit
+BASELINE_KERNELS = "a8dee45"
+#: modules that call the flow kernels (through their attribute ``_k``)
+KERNEL_USERS = (porenet.flow, porenet.throats)
 
 
 def config(n: int, porosity: float, rule: str, path: str = "incremental") -> SimulationConfig:
@@ -143,6 +152,73 @@ def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
     return (time.perf_counter() - t0) / repeats * 1e3
 
 
+def interleaved_kernels(phase: str, steps: int, kernels, chunk: int = 50) -> list[dict]:
+    """The stop rule with the current flow kernels and with ``kernels`` (a module with the
+    same functions), the two runs advanced alternately by ``chunk`` steps (ABBA order) so that
+    the machine's changing speed (±10–20 % within minutes here) hits both alike. Returns the
+    two rows; ``identical`` says whether their positions agree bit for bit at the end."""
+    current = porenet.flow._k
+
+    def use(mod) -> None:
+        for user in KERNEL_USERS:
+            user._k = mod
+
+    sims = {}
+    try:
+        for label, mod in (("current", current), ("baseline", kernels)):
+            use(mod)
+            sims[label] = (
+                Simulation(config(40, 0.71, "stop"))
+                if phase == "free"
+                else jammed_simulation("stop", JAMMED if phase == "jammed" else LATE)
+            )
+            for _ in range(20):
+                sims[label].step()
+        wall = dict.fromkeys(sims, 0.0)
+        split = {label: dict.fromkeys(s.timings, 0.0) for label, s in sims.items()}
+        order = ("current", "baseline")
+        for k in range(max(1, steps // chunk)):
+            for label in order if k % 2 == 0 else order[::-1]:
+                use(current if label == "current" else kernels)
+                sim = sims[label]
+                for key in sim.timings:
+                    sim.timings[key] = 0.0
+                t0 = time.perf_counter()
+                for _ in range(chunk):
+                    sim.step()
+                wall[label] += time.perf_counter() - t0
+                for key, v in sim.timings.items():
+                    split[label][key] += v
+    finally:
+        use(current)
+    done = max(1, steps // chunk) * chunk
+    identical = bool(
+        np.array_equal(sims["current"].state.positions, sims["baseline"].state.positions)
+    )
+    rows = []
+    for label, sim in sims.items():
+        n = len(sim.state.positions)
+        rows.append(
+            {
+                "grains": n,
+                "steps": done,
+                "steps_per_s": done / wall[label],
+                "ms_per_step": wall[label] / done * 1e3,
+                "us_per_grain_step": wall[label] / done / n * 1e6,
+                "split_ms": {k: v / done * 1e3 for k, v in split[label].items()},
+                "contacts_per_step": float(np.mean(sim.series["contacts"][-done:])),
+                "phase": phase,
+                "rule": "stop",
+                "side": 40,
+                "path": "incremental",
+                "flow": "current" if label == "current" else f"kernels {BASELINE_KERNELS}",
+                "interleaved": True,
+                "identical": identical,
+            }
+        )
+    return rows
+
+
 def profile(steps: int) -> list[dict]:
     """Free, jammed and late (φ = 0.80) phases, both rules; in the free and late phases also
     the stop rule with the pressure solver of commit ``BASELINE_FLOW`` (the refresh and
@@ -181,6 +257,21 @@ def profile(steps: int) -> list[dict]:
             + f", fallbacks {r['fallbacks_per_step']:.2f}",
             flush=True,
         )
+    kernels = load_baseline(BASELINE_KERNELS, "porenet/_flow_kernels.py")
+    for phase in ("free", "jammed", "late"):
+        pair = interleaved_kernels(
+            phase, steps if phase == "free" else max(100, steps // 2), kernels
+        )
+        cur, base = pair
+        for r, label in ((cur, "current"), (base, f"kernels {BASELINE_KERNELS}")):
+            print(_line(f"40x40 {phase} stop, interleaved, {label}", r))
+        print(
+            f"  {phase}: current / kernels of {BASELINE_KERNELS} = "
+            f"{cur['steps_per_s'] / base['steps_per_s']:.3f} in steps/s; positions identical: "
+            f"{cur['identical']}",
+            flush=True,
+        )
+        rows += pair
     return rows
 
 

@@ -33,19 +33,19 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINE = "b0538cb"
 
 
-def load_baseline(commit: str = BASELINE):
-    """``porenet/flow.py`` as of ``commit``, loaded as a module (it imports the current
-    kernels, ``porenet._flow_kernels``)."""
+def load_baseline(commit: str = BASELINE, path: str = "porenet/flow.py"):
+    """The module at ``path`` as of ``commit``, loaded under a name of its own (by default
+    ``porenet/flow.py``, which imports the current kernels, ``porenet._flow_kernels``)."""
     src = subprocess.run(
-        ["git", "-C", str(ROOT), "show", f"{commit}:porenet/flow.py"],
+        ["git", "-C", str(ROOT), "show", f"{commit}:{path}"],
         check=True,
         capture_output=True,
         text=True,
     ).stdout
-    name = f"flow_{commit}"
-    path = Path(tempfile.mkdtemp()) / f"{name}.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location(name, path)
+    name = f"{Path(path).stem}_{commit}"
+    file = Path(tempfile.mkdtemp()) / f"{name}.py"
+    file.write_text(src)
+    spec = importlib.util.spec_from_file_location(name, file)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod
     spec.loader.exec_module(mod)

@@ -140,8 +140,8 @@ def laplacian_product(ia, ib, gi, m, diag, x, y):  # pragma: no cover - compiled
     for i in range(n):
         y[i] = diag[i] * x[i]
     for t in range(m):
-        a = ia[t]
-        b = ib[t]
+        a = np.uint64(ia[t])  # (unsigned indices: no negative-index wraparound check)
+        b = np.uint64(ib[t])
         gt = gi[t]
         y[a] -= gt * x[b]
         y[b] -= gt * x[a]
@@ -204,13 +204,14 @@ def _etree(cp, ci, parent, ancestor):  # pragma: no cover - compiled
     for k in range(n):
         parent[k] = -1
         ancestor[k] = -1
-        for p in range(cp[k], cp[k + 1]):
+        for p in range(np.uint64(cp[k]), np.uint64(cp[k + 1])):
             i = ci[p]
             while i != -1 and i < k:
-                inext = ancestor[i]
-                ancestor[i] = k
+                u = np.uint64(i)  # (i ≥ 0 here; unsigned: see numeric_cholesky)
+                inext = ancestor[u]
+                ancestor[u] = k
                 if inext == -1:
-                    parent[i] = k
+                    parent[u] = k
                 i = inext
 
 
@@ -231,12 +232,13 @@ def symbolic_cholesky(cp, ci, parent, colcount, lp, work):  # pragma: no cover -
         flag[k] = -1
     for k in range(n):  # row k of L: the nodes of the etree reached from C(:,k)
         flag[k] = k
-        for p in range(cp[k], cp[k + 1]):
+        for p in range(np.uint64(cp[k]), np.uint64(cp[k + 1])):
             i = ci[p]
-            while i < k and flag[i] != k:
-                colcount[i] += 1
-                flag[i] = k
-                i = parent[i]
+            while i < k and flag[np.uint64(i)] != k:  # (i ≥ 0: a row of C or an etree parent)
+                u = np.uint64(i)
+                colcount[u] += 1
+                flag[u] = k
+                i = parent[u]
     lp[0] = 0
     flops = 0.0
     for k in range(n):
@@ -261,16 +263,17 @@ def numeric_cholesky(cp, ci, cx, parent, lp, li, lx, x, stack, flag, nextp):  # 
         # nonzero pattern of row k of L (ereach), in topological order on the stack top
         top = n
         flag[k] = k
-        for p in range(cp[k], cp[k + 1]):
+        for p in range(np.uint64(cp[k]), np.uint64(cp[k + 1])):
             i = ci[p]
             if i <= k:
-                x[i] += cx[p]
+                x[np.uint64(i)] += cx[p]
             length = 0
-            while i < k and flag[i] != k:
+            while i < k and flag[np.uint64(i)] != k:
+                u = np.uint64(i)
                 stack[length] = i  # the path, reversed below onto the top of the stack
                 length += 1
-                flag[i] = k
-                i = parent[i]
+                flag[u] = k
+                i = parent[u]
             while length > 0:
                 length -= 1
                 top -= 1
@@ -281,8 +284,10 @@ def numeric_cholesky(cp, ci, cx, parent, lp, li, lx, x, stack, flag, nextp):  # 
             i = stack[t]
             lki = x[i] / lx[lp[i]]
             x[i] = 0.0
-            for p in range(lp[i] + 1, nextp[i]):
-                x[li[p]] -= lx[p] * lki
+            # unsigned indices: numba checks signed ones for negative-index wraparound, which
+            # costs a third of the factorisation's time here
+            for p in range(np.uint64(lp[i] + 1), np.uint64(nextp[i])):
+                x[np.uint64(li[p])] -= lx[p] * lki
             d -= lki * lki
             p = nextp[i]
             nextp[i] = p + 1
@@ -318,27 +323,28 @@ def cholesky_solve(lp, li, lx, dinv, perm, b, x, y):  # pragma: no cover - compi
     for k in range(n):
         i = perm[k]
         y[k] = b[i] if i < nb else 0.0
-    for j in range(n):  # L y = P b
+    one = np.uint64(1)
+    for j in range(n):  # L y = P b (unsigned indices, see numeric_cholesky)
         yj = y[j] * dinv[j]
         y[j] = yj
-        for p in range(lp[j] + 1, lp[j + 1]):
-            y[li[p]] -= lx[p] * yj
+        for p in range(np.uint64(lp[j] + 1), np.uint64(lp[j + 1])):
+            y[np.uint64(li[p])] -= lx[p] * yj
     for j in range(n - 1, -1, -1):  # Lᵀ z = y
-        p = lp[j] + 1
-        stop = lp[j + 1]
+        p = np.uint64(lp[j] + 1)
+        stop = np.uint64(lp[j + 1])
         s0 = 0.0
         s1 = 0.0
         s2 = 0.0
         s3 = 0.0
-        while p + 3 < stop:
-            s0 += lx[p] * y[li[p]]
-            s1 += lx[p + 1] * y[li[p + 1]]
-            s2 += lx[p + 2] * y[li[p + 2]]
-            s3 += lx[p + 3] * y[li[p + 3]]
-            p += 4
+        while p + np.uint64(3) < stop:
+            s0 += lx[p] * y[np.uint64(li[p])]
+            s1 += lx[p + one] * y[np.uint64(li[p + one])]
+            s2 += lx[p + np.uint64(2)] * y[np.uint64(li[p + np.uint64(2)])]
+            s3 += lx[p + np.uint64(3)] * y[np.uint64(li[p + np.uint64(3)])]
+            p += np.uint64(4)
         while p < stop:
-            s0 += lx[p] * y[li[p]]
-            p += 1
+            s0 += lx[p] * y[np.uint64(li[p])]
+            p += one
         y[j] = (y[j] - ((s0 + s1) + (s2 + s3))) * dinv[j]
     for k in range(n):
         i = perm[k]
