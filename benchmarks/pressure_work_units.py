@@ -9,6 +9,9 @@ states), the time of
 * the numeric factorisation (``numeric_cholesky``), against its flops Σc² and entries nnz(L),
 * the symbolic analysis with the permutation (``permute_upper`` + ``symbolic_cholesky``),
 * one CG iteration (``pcg`` with a perturbed factor, 8 iterations, per iteration),
+* a new fill-reducing ordering (``_order``: the graph, PETSc's AMD, permutation and analysis),
+  against a factorisation with its analysis at that ordering's own fill — the measured
+  counterpart of ``ORDERING_PRICE`` (median over the states),
 
 fits time = α·flops + β·nnz(L) (factorisation and analysis) and time = γ·nnz(L) + δ·(m + n)
 (iteration) by least squares on the relative misfit, and prints the model's work units, in flops of the numeric
@@ -108,6 +111,19 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
         assert k == its
 
     t_it = best(iterations, repeat) / its
+    # a new fill-reducing ordering with its graph, permutation and symbolic analysis (what
+    # _order does), and a factorisation at that ordering's own fill: ORDERING_PRICE is the
+    # ratio of the two
+    saved = (cs.perm.copy(), cs.ordering_lnz, cs.ordering_cost, cs.ordering_excess, cs.orderings)
+    t_order = best(cs._order, max(3, repeat // 3))
+    fresh_lnz, fresh_flops = cs.ordering_lnz, cs.ordering_cost
+    if cs.li.size < fresh_lnz:  # (the kernels do not check bounds)
+        cs.li = np.empty(fresh_lnz, cs.li.dtype)
+        cs.lx = np.empty(fresh_lnz, cs.lx.dtype)
+    t_fresh = best(numeric, repeat) + best(analysis, repeat)
+    cs.perm, cs.ordering_lnz, cs.ordering_cost, cs.ordering_excess, cs.orderings = saved
+    cs.pinv[cs.perm] = np.arange(n)
+    cs.symbolic_valid = False
     cs.refresh()  # leave the solver as it was: factor of the current matrix
     return {
         "n": n,
@@ -117,6 +133,11 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
         "numeric_ms": t_num * 1e3,
         "analysis_ms": t_sym * 1e3,
         "iteration_ms": t_it * 1e3,
+        "ordering_ms": t_order * 1e3,
+        "fresh_lnz": int(fresh_lnz),
+        "fresh_factor_cost": float(fresh_flops),
+        "fresh_factorisation_ms": t_fresh * 1e3,
+        "ordering_in_factorisations": t_order / t_fresh,
     }
 
 
@@ -150,14 +171,15 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     hdr = f"{'state':26s} {'n':>6s} {'nnz(L)':>8s} {'flops':>9s} {'numeric':>8s} {'analysis':>8s}"
-    print(hdr + f" {'CG it':>7s}  (ms)")
+    print(hdr + f" {'CG it':>7s} {'ordering':>8s}  (ms) {'ordering/factorisation':>23s}")
     for label, sim in states():
         r = measure(sim._solver._compiled, args.repeat)
         r["state"] = label
         rows.append(r)
         print(
             f"{label:26s} {r['n']:6d} {r['lnz']:8d} {r['flops']:9.3g} {r['numeric_ms']:8.3f} "
-            f"{r['analysis_ms']:8.3f} {r['iteration_ms']:7.4f}",
+            f"{r['analysis_ms']:8.3f} {r['iteration_ms']:7.4f} {r['ordering_ms']:8.3f}"
+            f"{r['ordering_in_factorisations']:29.2f}",
             flush=True,
         )
     f = fit(rows)
@@ -166,8 +188,10 @@ def main() -> None:
         "factor_entry_units": cls.FACTOR_ENTRY_UNITS,
         "solve_entry_units": cls.SOLVE_ENTRY_UNITS,
         "vector_units": cls.VECTOR_UNITS,
+        "ordering_price": cls.ORDERING_PRICE,
     }
     print(f"fit: {f['ns_per_flop']:.3f} ns per factorisation flop; in those units")
+    f["ordering_price"] = float(np.median([r["ordering_in_factorisations"] for r in rows]))
     for k, v in used.items():
         print(f"  {k:20s} measured {f[k]:6.2f}   used {v:6.2f}")
     print(
