@@ -45,6 +45,7 @@ __all__ = [
     "DeltaSensitivity",
     "HistogramPeaks",
     "HistogramStats",
+    "InverseLogBootstrap",
     "InverseLogFit",
     "PAPER_FIT_A",
     "PAPER_FIT_B",
@@ -53,6 +54,7 @@ __all__ = [
     "THRESHOLD_RTOL",
     "angle_bin_edges",
     "angle_histogram",
+    "bootstrap_inverse_log",
     "contact_number",
     "delta_sensitivity",
     "fit_inverse_log",
@@ -836,4 +838,85 @@ def fit_inverse_log(
         method=method,
         absolute_sigma=absolute,
         n=n,
+    )
+
+
+@dataclass(frozen=True)
+class InverseLogBootstrap:
+    """Spread of the fit (a + b ln φ)⁻¹ over resampled realizations.
+
+    ``replicates`` fits, each to the per-porosity means of realizations drawn with replacement
+    (as many as there are at each porosity). ``*_std``: standard deviation over the replicates;
+    ``*_interval``: their central 68 % (16th and 84th percentiles). ``phi_divergence`` is
+    exp(−a/b) of each replicate; replicates with b = 0 are dropped (``dropped``)."""
+
+    replicates: int
+    a_std: float
+    b_std: float
+    phi_divergence_std: float
+    a_interval: tuple[float, float]
+    b_interval: tuple[float, float]
+    phi_divergence_interval: tuple[float, float]
+    dropped: int
+
+
+def bootstrap_inverse_log(
+    phi: ArrayLike,
+    samples: Sequence[ArrayLike],
+    sigma: ArrayLike | None = None,
+    *,
+    replicates: int = 2000,
+    seed: int = 0,
+) -> InverseLogBootstrap:
+    """Bootstrap over realizations of the weighted linear fit of :func:`fit_inverse_log`.
+
+    ``samples[i]``: the κ/κ0 of every realization at porosity ``phi[i]`` (at least two each).
+    Each replicate draws, at every porosity independently, as many realizations as there are,
+    with replacement, and fits their means with the weights ``sigma`` (default: the standard
+    errors of the original means), kept fixed so that a replicate that drew one realization
+    several times does not get an infinite weight. The spread says how much the fit moves
+    with the realizations' scatter alone; unlike the χ²-scaled errors it does not grow when
+    the form misfits the means. Deterministic for a given ``seed``."""
+    p = np.asarray(phi, dtype=np.float64).ravel()
+    require(len(samples) == p.size, f"{len(samples)} sample sets for {p.size} porosities")
+    require(
+        isinstance(replicates, int) and replicates >= 10,
+        f"replicates = {replicates!r}: allowed integers >= 10",
+    )
+    ks = [np.asarray(k, dtype=np.float64).ravel() for k in samples]
+    for ph, k in zip(p, ks, strict=True):
+        require(k.size >= 2, f"porosity {ph:g} has {k.size} realization(s): at least 2 needed")
+    if sigma is None:
+        sig = np.array([k.std(ddof=1) / math.sqrt(k.size) for k in ks])
+    else:
+        sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64).ravel(), p.shape).copy()
+    require(
+        bool(np.all(np.isfinite(sig)) and np.all(sig > 0)),
+        f"sigma {sig} is out of range: allowed (0, inf) at every porosity",
+    )
+    rng = np.random.default_rng(seed)
+    draws = np.empty((replicates, p.size))
+    for i, k in enumerate(ks):
+        draws[:, i] = k[rng.integers(0, k.size, size=(replicates, k.size))].mean(axis=1)
+    a = np.empty(replicates)
+    b = np.empty(replicates)
+    for r in range(replicates):
+        f = fit_inverse_log(p, draws[r], sig, absolute_sigma=True)
+        a[r], b[r] = f.a, f.b
+    ok = b != 0.0
+    phid = np.exp(-a[ok] / b[ok])
+
+    def interval(x: np.ndarray) -> tuple[float, float]:
+        lo, hi = np.percentile(x, [16.0, 84.0])
+        return float(lo), float(hi)
+
+    return InverseLogBootstrap(
+        replicates=replicates,
+        a_std=float(a.std(ddof=1)),
+        b_std=float(b.std(ddof=1)),
+        phi_divergence_std=float(phid.std(ddof=1)),
+        a_interval=interval(a),
+        b_interval=interval(b),
+        phi_divergence_interval=interval(phid),
+        dropped=int((~ok).sum()),
     )

@@ -14,6 +14,7 @@ from porenet.analysis import (
     PAPER_FIT_B,
     angle_bin_edges,
     angle_histogram,
+    bootstrap_inverse_log,
     contact_number,
     delta_sensitivity,
     fit_inverse_log,
@@ -352,6 +353,57 @@ def test_fit_errors():
         fit_inverse_log([0.5, 0.6], [1.0, 2.0], [0.1, 0.0])
     two = fit_inverse_log([0.5, 0.6], [1.0, 2.0])
     assert math.isnan(two.a_err)  # no degrees of freedom for a scaled covariance
+
+
+def test_bootstrap_of_identical_realizations_has_no_spread():
+    k = inverse_log_model(PHI, PAPER_FIT_A, PAPER_FIT_B)
+    boot = bootstrap_inverse_log(PHI, [np.full(5, v) for v in k], sigma=0.01 * k, replicates=50)
+    assert boot.a_std < 1e-9 and boot.b_std < 1e-9 and boot.phi_divergence_std < 1e-9
+    lo, hi = boot.phi_divergence_interval
+    assert lo == pytest.approx(math.exp(-PAPER_FIT_A / PAPER_FIT_B)) == pytest.approx(hi)
+    assert boot.dropped == 0 and boot.replicates == 50
+
+
+def test_bootstrap_spread_matches_the_fit_error_of_the_means():
+    # five realizations per porosity scattered about the model: the bootstrap's spread of a,
+    # b and the divergence porosity is the fit's own error of the means, up to the bootstrap's
+    # (n-1)/n bias in the variance and the sampling noise of five realizations
+    a, b = -0.15, -1.0
+    truth = inverse_log_model(PHI, a, b)
+    rng = np.random.default_rng(3)
+    ratios = []
+    for _ in range(4):
+        samples = [t * (1.0 + 0.05 * rng.standard_normal(5)) for t in truth]
+        means = np.array([x.mean() for x in samples])
+        se = np.array([x.std(ddof=1) / np.sqrt(5) for x in samples])
+        fit = fit_inverse_log(PHI, means, se)
+        boot = bootstrap_inverse_log(PHI, samples, replicates=400, seed=1)
+        ratios.append(
+            [
+                boot.a_std / fit.a_err,
+                boot.b_std / fit.b_err,
+                boot.phi_divergence_std / fit.phi_divergence_err,
+            ]
+        )
+        lo, hi = boot.phi_divergence_interval
+        assert lo < fit.phi_divergence < hi
+    r = np.mean(ratios, axis=0)
+    assert np.all((0.6 < r) & (r < 1.2)), r
+
+
+def test_bootstrap_is_deterministic_and_checks_its_input():
+    k = inverse_log_model(PHI, -0.15, -1.0)
+    samples = [v * np.array([0.97, 1.0, 1.04]) for v in k]
+    one = bootstrap_inverse_log(PHI, samples, replicates=20, seed=4)
+    assert one == bootstrap_inverse_log(PHI, samples, replicates=20, seed=4)
+    with pytest.raises(InputError, match="at least 2"):
+        bootstrap_inverse_log(PHI[:2], [[1.0], [2.0, 2.1]])
+    with pytest.raises(InputError, match="sample sets"):
+        bootstrap_inverse_log(PHI, samples[:-1])
+    with pytest.raises(InputError, match="replicates"):
+        bootstrap_inverse_log(PHI, samples, replicates=5)
+    with pytest.raises(InputError, match="sigma"):
+        bootstrap_inverse_log(PHI[:1], [[1.0, 1.0]])
 
 
 # --------------------------------------------------------------------------------------------

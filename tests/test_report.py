@@ -70,6 +70,11 @@ def test_tiny_report_end_to_end(tmp_path):
     numbers = json.loads((tmp_path / "docs" / "numbers.json").read_text())
     assert set(numbers["peaks"]) == {"0.57", "0.71", "0.8"}
     assert {"a", "b", "a_err", "b_err", "phi_divergence"} <= set(numbers["fit"])
+    boot = numbers["fit"]["bootstrap"]  # over the realizations (two per porosity here)
+    assert boot["replicates"] == 2000 and boot["phi_divergence_std"] >= 0.0
+    lo, hi = boot["phi_divergence_interval"]
+    assert lo <= hi and "A bootstrap over realizations" in text
+    assert all(len(v["kappa_ratios"]) == v["runs"] for v in numbers["kappa"].values())
     assert "## Comparison with the paper" in text and "## Provenance" in text
     # an animation per figure porosity, linked from the report, and the steady-state table
     from PIL import Image
@@ -242,3 +247,29 @@ def test_kappa_fit_scales_its_errors_when_the_model_misfits_the_means():
     assert scaled.phi_divergence_err == pytest.approx(raw.phi_divergence_err * ratio)
     good = kappa_fit(phi, exact + 0.1 * kick, sigma)
     assert good.absolute_sigma and good.chi2_reduced <= 1.0
+
+
+def test_fit_discussion_compares_the_bootstrap_with_the_scaled_errors():
+    """With χ²-scaled errors much larger than the bootstrap's spread, the page says that the
+    rest of the error is the form's misfit; without a bootstrap it says nothing about it."""
+    import numpy as np
+
+    from porenet.analysis import bootstrap_inverse_log, inverse_log_model
+    from verification.report import _fit_discussion, kappa_fit
+
+    phi = np.linspace(0.57, 0.80, 9)
+    exact = inverse_log_model(phi, -0.1, -0.6)
+    rng = np.random.default_rng(2)
+    kick = np.where(np.arange(9) % 2, 1.0, -1.0) * 0.05 * exact  # misfit: 5× the errors
+    samples = [
+        (e + k) * (1.0 + 0.02 * rng.standard_normal(5)) for e, k in zip(exact, kick, strict=True)
+    ]
+    means = np.array([x.mean() for x in samples])
+    se = np.array([x.std(ddof=1) / np.sqrt(5) for x in samples])
+    fit = kappa_fit(phi, means, se)
+    boot = bootstrap_inverse_log(phi, samples, se, replicates=200)
+    assert not fit.absolute_sigma and fit.phi_divergence_err > 1.5 * boot.phi_divergence_std
+    text = _fit_discussion(fit, boot)
+    assert "A bootstrap over realizations (200 replicates" in text
+    assert "the rest is the form's misfit" in text
+    assert "bootstrap" not in _fit_discussion(fit)

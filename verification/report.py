@@ -25,6 +25,7 @@ import numpy as np
 from porenet.analysis import (
     PAPER_FIT_A,
     PAPER_FIT_B,
+    bootstrap_inverse_log,
     delta_sensitivity,
     fit_inverse_log,
     histogram_peaks,
@@ -241,6 +242,7 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
         k = np.array([s["kappa_over_kappa0"] for s in summaries])
         stats[phi] = {
             "kappa_ratio_mean": float(k.mean()),
+            "kappa_ratios": [float(v) for v in k],
             "kappa_ratio_se": float(k.std(ddof=1) / np.sqrt(len(k)))
             if len(k) > 1
             else float("nan"),
@@ -640,6 +642,12 @@ def build_report(
     kse = np.array([kstats[p]["kappa_ratio_se"] for p in preset.porosities])
     sigma = kse if np.all(np.isfinite(kse)) and np.all(kse > 0) else None
     fit = kappa_fit(phis, kmean, sigma)
+    samples = [kstats[p]["kappa_ratios"] for p in preset.porosities]
+    fit_bootstrap = (
+        bootstrap_inverse_log(phis, samples, sigma)
+        if sigma is not None and min(len(k) for k in samples) >= 2
+        else None
+    )
 
     # 3. figures --------------------------------------------------------------------------------
     from porenet.network import render_run
@@ -822,6 +830,7 @@ def build_report(
             "chi2_reduced": fit.chi2_reduced,
             "errors_scaled_by_chi2": not fit.absolute_sigma,
             "method": fit.method,
+            "bootstrap": None if fit_bootstrap is None else asdict(fit_bootstrap),
         },
         "sensitivity": {str(p): rows for p, rows in sens_by_phi.items()},
         "wall_time_s": wall,
@@ -842,6 +851,7 @@ def build_report(
                 peaks=peaks,
                 interior_peaks=interior_peaks,
                 fit=fit,
+                fit_bootstrap=fit_bootstrap,
                 conf_pngs=conf_pngs,
                 anim_gifs=anim_gifs,
                 sens_by_phi=sens_by_phi,
@@ -888,6 +898,7 @@ class ReportData:
     sens_steps: dict
     sens_not_run: list
     history: dict
+    fit_bootstrap: object = None
 
 
 def _markdown(r: ReportData) -> str:
@@ -1184,7 +1195,9 @@ def _markdown(r: ReportData) -> str:
             [[c["quantity"], c["ours"], c["paper"], c["verdict"]] for c in r.comparison],
         ),
         "",
-        _discussion(preset, peaks, fit, kstats, r.sens_by_phi, r.comparison, r.sens_steps),
+        _discussion(
+            preset, peaks, fit, kstats, r.sens_by_phi, r.comparison, r.sens_steps, r.fit_bootstrap
+        ),
         "",
     ]
     lines += [
@@ -1309,7 +1322,9 @@ def _step_cap_effect(sens_rows: list) -> str | None:
     )
 
 
-def _discussion(preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps) -> str:
+def _discussion(
+    preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps, fit_bootstrap=None
+) -> str:
     sens_rows = sens_by_phi[preset.sensitivity_porosities[0]]
     parts = []
     if preset.grains < 40 or preset.realizations < 5:
@@ -1394,7 +1409,7 @@ def _discussion(preset, peaks, fit, kstats, sens_by_phi, comparison, sens_steps)
     effect = _step_cap_effect(sens_rows)
     if effect:
         parts.append(effect)
-    parts.append(_fit_discussion(fit))
+    parts.append(_fit_discussion(fit, fit_bootstrap))
     steps = _steps_discussion(kstats, sens_steps)
     if steps:
         parts.append(steps)
@@ -1457,8 +1472,10 @@ def kappa_fit(phis: np.ndarray, kmean: np.ndarray, sigma: np.ndarray | None):
     return fit
 
 
-def _fit_discussion(fit) -> str:
-    """a, b and the divergence porosity against the paper's, with what a κ0 factor explains."""
+def _fit_discussion(fit, bootstrap=None) -> str:
+    """a, b and the divergence porosity against the paper's, with what a κ0 factor explains,
+    and (``bootstrap``, an :class:`~porenet.analysis.InverseLogBootstrap`) how far the
+    realizations' scatter alone moves the fit."""
     ca, cb = PAPER["a"] / fit.a, PAPER["b"] / fit.b
     phi_paper = float(np.exp(-PAPER["a"] / PAPER["b"]))
     text = (
@@ -1479,16 +1496,30 @@ def _fit_discussion(fit) -> str:
         f"the paper's {phi_paper:.3g}"
     )
     z = abs(fit.phi_divergence - phi_paper) / fit.phi_divergence_err
-    return (
-        text
-        + (", within 2 s.e." if z <= 2 else f", {z:.0f} s.e. apart.")
-        + (
-            " The two factors differ, so the shape of κ(φ) differs beyond a normalisation."
-            if abs(ca / cb - 1.0) > 0.1
-            else " The two factors agree within 10 %: up to the normalisation our κ(φ) has the "
-            "paper's shape."
-        )
+    text += (", within 2 s.e." if z <= 2 else f", {z:.0f} s.e. apart.") + (
+        " The two factors differ, so the shape of κ(φ) differs beyond a normalisation."
+        if abs(ca / cb - 1.0) > 0.1
+        else " The two factors agree within 10 %: up to the normalisation our κ(φ) has the "
+        "paper's shape."
     )
+    if bootstrap is not None:
+        lo, hi = bootstrap.phi_divergence_interval
+        text += (
+            f" A bootstrap over realizations ({bootstrap.replicates} replicates: at each "
+            "porosity the realizations drawn again with replacement, the weights kept) moves "
+            f"the divergence porosity by ± {bootstrap.phi_divergence_std:.2g} (68 %: "
+            f"{lo:.3g}–{hi:.3g}), a by ± {bootstrap.a_std:.2g} and b by ± {bootstrap.b_std:.2g}"
+        )
+        ratio = fit.phi_divergence_err / bootstrap.phi_divergence_std
+        if not fit.absolute_sigma and ratio > 1.5:
+            text += (
+                f": the realizations' scatter alone gives an error {ratio:.1f}× smaller than "
+                "the one stated; the rest is the form's misfit, which the scaling by "
+                "√(χ²/dof) counts as noise (the conservative reading)."
+            )
+        else:
+            text += "."
+    return text
 
 
 def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str | None:
