@@ -11,9 +11,10 @@ both rules, in the free phase (the first ``--steps`` steps from the lattice, φ 
 in the jammed phase (from ``benchmarks/data/jammed_40x40_phi057.npz``: a φ = 0.57 layer after
 5000 stop-rule steps) and in the late phase of a φ = 0.80 run (``late_40x40_phi080.npz``, also
 on the full re-triangulation path as a baseline; free and late phases also with the pressure
-solver of commit ``BASELINE_FLOW``, ``flow = "0b561ef"``; and the stop rule in all three phases
-with the flow kernels of commit ``BASELINE_KERNELS``, interleaved with the current ones in
-chunks of 50 steps, which must give the same positions bit for bit), with the split per step
+solver of commit ``BASELINE_FLOW``, ``flow = "0b561ef"``; and, interleaved with the current code in
+chunks of 50 steps, the stop rule with the flow kernels of commit ``BASELINE_KERNELS`` in all
+three phases, which must give the same positions bit for bit, and with the pressure solver of
+``BASELINE_FLOW`` in the free and late phases), with the split per step
 (triangulation, throats, pressure, drag, contacts, bookkeeping) and the contact step alone
 (one step's inputs replayed, so the rest of the step does not evict its data from the
 caches). Tables are printed and stored in benchmarks/results/*.json.
@@ -152,71 +153,94 @@ def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
     return (time.perf_counter() - t0) / repeats * 1e3
 
 
-def interleaved_kernels(phase: str, steps: int, kernels, chunk: int = 50) -> list[dict]:
-    """The stop rule with the current flow kernels and with ``kernels`` (a module with the
-    same functions), the two runs advanced alternately by ``chunk`` steps (ABBA order) so that
-    the machine's changing speed (±10–20 % within minutes here) hits both alike. Returns the
-    two rows; ``identical`` says whether their positions agree bit for bit at the end."""
-    current = porenet.flow._k
-
-    def use(mod) -> None:
-        for user in KERNEL_USERS:
-            user._k = mod
-
+def interleaved(phase: str, steps: int, label: str, install, chunk: int = 50) -> list[dict]:
+    """The stop rule on the current code and on a baseline, the two runs advanced alternately
+    by ``chunk`` steps (ABBA order, an even number of chunks) so that the machine's changing
+    speed (up to 2× within minutes here) hits both alike. ``install(baseline)`` switches the
+    code path (called before each run is built and before each of its chunks); ``label``
+    names the baseline. Returns the two rows; ``identical`` says whether their positions
+    agree bit for bit at the end."""
     sims = {}
     try:
-        for label, mod in (("current", current), ("baseline", kernels)):
-            use(mod)
-            sims[label] = (
+        for name in ("current", "baseline"):
+            install(name == "baseline")
+            sims[name] = (
                 Simulation(config(40, 0.71, "stop"))
                 if phase == "free"
                 else jammed_simulation("stop", JAMMED if phase == "jammed" else LATE)
             )
             for _ in range(20):
-                sims[label].step()
+                sims[name].step()
         wall = dict.fromkeys(sims, 0.0)
-        split = {label: dict.fromkeys(s.timings, 0.0) for label, s in sims.items()}
+        split = {name: dict.fromkeys(s.timings, 0.0) for name, s in sims.items()}
+        stats0 = {name: dict(s._solver.stats) for name, s in sims.items()}
+        chunks = max(2, 2 * round(steps / (2 * chunk)))
         order = ("current", "baseline")
-        for k in range(max(1, steps // chunk)):
-            for label in order if k % 2 == 0 else order[::-1]:
-                use(current if label == "current" else kernels)
-                sim = sims[label]
+        for k in range(chunks):
+            for name in order if k % 2 == 0 else order[::-1]:
+                install(name == "baseline")
+                sim = sims[name]
                 for key in sim.timings:
                     sim.timings[key] = 0.0
                 t0 = time.perf_counter()
                 for _ in range(chunk):
                     sim.step()
-                wall[label] += time.perf_counter() - t0
+                wall[name] += time.perf_counter() - t0
                 for key, v in sim.timings.items():
-                    split[label][key] += v
+                    split[name][key] += v
     finally:
-        use(current)
-    done = max(1, steps // chunk) * chunk
+        install(False)
+    done = chunks * chunk
     identical = bool(
         np.array_equal(sims["current"].state.positions, sims["baseline"].state.positions)
     )
     rows = []
-    for label, sim in sims.items():
+    for name, sim in sims.items():
         n = len(sim.state.positions)
         rows.append(
             {
                 "grains": n,
                 "steps": done,
-                "steps_per_s": done / wall[label],
-                "ms_per_step": wall[label] / done * 1e3,
-                "us_per_grain_step": wall[label] / done / n * 1e6,
-                "split_ms": {k: v / done * 1e3 for k, v in split[label].items()},
+                "steps_per_s": done / wall[name],
+                "ms_per_step": wall[name] / done * 1e3,
+                "us_per_grain_step": wall[name] / done / n * 1e6,
+                "split_ms": {k: v / done * 1e3 for k, v in split[name].items()},
                 "contacts_per_step": float(np.mean(sim.series["contacts"][-done:])),
+                "solver": {
+                    k: (sim._solver.stats[k] - stats0[name][k]) / done for k in stats0[name]
+                },
                 "phase": phase,
                 "rule": "stop",
                 "side": 40,
                 "path": "incremental",
-                "flow": "current" if label == "current" else f"kernels {BASELINE_KERNELS}",
+                "flow": "current" if name == "current" else label,
                 "interleaved": True,
                 "identical": identical,
             }
         )
     return rows
+
+
+def kernels_installer(kernels):
+    """``install`` for :func:`interleaved`: the flow kernels module ``kernels`` as baseline."""
+    current = porenet.flow._k
+
+    def install(baseline: bool) -> None:
+        for user in KERNEL_USERS:
+            user._k = kernels if baseline else current
+
+    return install
+
+
+def solver_installer(solver):
+    """``install`` for :func:`interleaved`: the pressure solver class ``solver`` as baseline
+    (a run keeps the solver it was built with)."""
+    current = simulation.PressureSolver
+
+    def install(baseline: bool) -> None:
+        simulation.PressureSolver = solver if baseline else current
+
+    return install
 
 
 def profile(steps: int) -> list[dict]:
@@ -257,21 +281,32 @@ def profile(steps: int) -> list[dict]:
             + f", fallbacks {r['fallbacks_per_step']:.2f}",
             flush=True,
         )
-    kernels = load_baseline(BASELINE_KERNELS, "porenet/_flow_kernels.py")
-    for phase in ("free", "jammed", "late"):
-        pair = interleaved_kernels(
-            phase, steps if phase == "free" else max(100, steps // 2), kernels
-        )
-        cur, base = pair
-        for r, label in ((cur, "current"), (base, f"kernels {BASELINE_KERNELS}")):
-            print(_line(f"40x40 {phase} stop, interleaved, {label}", r))
-        print(
-            f"  {phase}: current / kernels of {BASELINE_KERNELS} = "
-            f"{cur['steps_per_s'] / base['steps_per_s']:.3f} in steps/s; positions identical: "
-            f"{cur['identical']}",
-            flush=True,
-        )
-        rows += pair
+    # interleaved A/B: the kernels of BASELINE_KERNELS (bit-identical results expected) and
+    # the pressure solver of BASELINE_FLOW (same physics, other refresh/ordering choices)
+    comparisons = [
+        (f"kernels {BASELINE_KERNELS}", ("free", "jammed", "late"), kernels_installer(
+            load_baseline(BASELINE_KERNELS, "porenet/_flow_kernels.py")
+        )),
+        (f"solver {BASELINE_FLOW}", ("free", "late"), solver_installer(baseline)),
+    ]  # fmt: skip
+    for label, phases, install in comparisons:
+        for phase in phases:
+            pair = interleaved(
+                phase, steps if phase == "free" else max(100, steps // 2), label, install
+            )
+            cur, base = pair
+            for r, name in ((cur, "current"), (base, label)):
+                print(_line(f"40x40 {phase} stop, interleaved, {name}", r))
+            print(
+                f"  {phase}: current / {label} = "
+                f"{cur['steps_per_s'] / base['steps_per_s']:.3f} in steps/s; positions "
+                f"identical: {cur['identical']}; per step current / baseline: "
+                + ", ".join(
+                    f"{k} {cur['solver'][k]:.2f}/{base['solver'][k]:.2f}" for k in cur["solver"]
+                ),
+                flush=True,
+            )
+            rows += pair
     return rows
 
 

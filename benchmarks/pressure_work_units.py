@@ -116,7 +116,7 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
     # ratio of the two
     saved = (cs.perm.copy(), cs.ordering_lnz, cs.ordering_cost, cs.ordering_excess, cs.orderings)
     t_order = best(cs._order, max(3, repeat // 3))
-    fresh_lnz, fresh_flops = cs.ordering_lnz, cs.ordering_cost
+    fresh_lnz, fresh_cost = cs.ordering_lnz, cs.ordering_cost
     if cs.li.size < fresh_lnz:  # (the kernels do not check bounds)
         cs.li = np.empty(fresh_lnz, cs.li.dtype)
         cs.lx = np.empty(fresh_lnz, cs.lx.dtype)
@@ -125,6 +125,7 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
     cs.pinv[cs.perm] = np.arange(n)
     cs.symbolic_valid = False
     cs.refresh()  # leave the solver as it was: factor of the current matrix
+    cs.ordering_excess = saved[3]  # (refresh() accounted its factorisation once more)
     return {
         "n": n,
         "m": cs.m,
@@ -135,7 +136,7 @@ def measure(cs: _LaggedCholeskyCG, repeat: int) -> dict:
         "iteration_ms": t_it * 1e3,
         "ordering_ms": t_order * 1e3,
         "fresh_lnz": int(fresh_lnz),
-        "fresh_factor_cost": float(fresh_flops),
+        "fresh_factor_cost": float(fresh_cost),
         "fresh_factorisation_ms": t_fresh * 1e3,
         "ordering_in_factorisations": t_order / t_fresh,
     }

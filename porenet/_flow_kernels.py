@@ -234,7 +234,9 @@ def symbolic_cholesky(cp, ci, parent, colcount, lp, work):  # pragma: no cover -
         flag[k] = k
         for p in range(np.uint64(cp[k]), np.uint64(cp[k + 1])):
             i = ci[p]
-            while i < k and flag[np.uint64(i)] != k:  # (i ≥ 0: a row of C or an etree parent)
+            # i ≥ 0 here: k is an etree ancestor of every row i < k of C(:,k), so the walk
+            # meets k or a node flagged for k before it could reach a root (parent −1)
+            while i < k and flag[np.uint64(i)] != k:
                 u = np.uint64(i)
                 colcount[u] += 1
                 flag[u] = k
@@ -249,8 +251,11 @@ def symbolic_cholesky(cp, ci, parent, colcount, lp, work):  # pragma: no cover -
 
 @njit(cache=True)
 def numeric_cholesky(cp, ci, cx, parent, lp, li, lx, x, stack, flag, nextp):  # pragma: no cover
-    """L (CSC, diagonal first in each column) with C = L Lᵀ; C = upper(P A Pᵀ), ``lp`` from
-    :func:`symbolic_cholesky`. Workspace: ``x`` (n float), ``stack``/``flag``/``nextp`` (n int).
+    """L (CSC, diagonal first in each column) with C = L Lᵀ; C = upper(P A Pᵀ), ``parent`` and
+    ``lp`` from :func:`symbolic_cholesky` of this very pattern (the row-pattern walks index
+    unsigned and rely on ``parent`` being C's elimination tree: with a stale tree they could
+    leave the arrays, and numba checks no bounds). Workspace: ``x`` (n float),
+    ``stack``/``flag``/``nextp`` (n int).
 
     Returns 0 on success, or k+1 when the k-th pivot is not positive (A not SPD).
     """

@@ -372,8 +372,9 @@ class _LaggedCholeskyCG:
     EXPLORE_AFTER = 16
     EXPLORE_MAX = 256
     #: the price of a new fill-reducing ordering, in factorisations at the ordering's own fill
-    #: (measured at 40×40: AMD with its graph 1.5–2.4 ms, a factorisation with its analysis at
-    #: fresh fill 1.5–1.9 ms)
+    #: (set on 2026-12-18 from AMD with its graph 1.5–2.4 ms against a factorisation with its
+    #: analysis at fresh fill 1.5–1.9 ms; with the faster kernels of 2026-12-20 an ordering
+    #: costs 2.2–3.5 factorisations at 40×40, benchmarks/pressure_work_units.py, docs/flow.md)
     ORDERING_PRICE = 1.0
     #: work units (flops of the numeric factorisation) per factor entry: in the factorisation
     #: with its symbolic analysis, in one CG iteration (two triangular sweeps), and per pore

@@ -133,6 +133,67 @@ def test_cholesky_matches_numpy(seed):
     np.testing.assert_allclose(x, np.linalg.solve(L, c_in), rtol=1e-10)
 
 
+def _up_looking_reference(cp, ci, cx, parent, lp):
+    """Plain-Python statement of numeric_cholesky, operation for operation (same order of
+    every floating-point operation), so the kernel must agree with it bit for bit."""
+    n = cp.size - 1
+    nextp = lp[:-1].copy()
+    li = np.zeros(lp[n], np.int64)
+    lx = np.zeros(lp[n])
+    x = np.zeros(n)
+    flag = np.full(n, -1)
+    for kk in range(n):
+        top, stack = [], []
+        flag[kk] = kk
+        for p in range(cp[kk], cp[kk + 1]):
+            i = ci[p]
+            if i <= kk:
+                x[i] += cx[p]
+            path = []
+            while i < kk and flag[i] != kk:
+                path.append(i)
+                flag[i] = kk
+                i = parent[i]
+            stack = path + stack  # (the kernel's stack top: the latest path first)
+        top = stack
+        d = x[kk]
+        x[kk] = 0.0
+        for i in top:
+            lki = x[i] / lx[lp[i]]
+            x[i] = 0.0
+            for p in range(lp[i] + 1, nextp[i]):
+                x[li[p]] -= lx[p] * lki
+            d -= lki * lki
+            li[nextp[i]], lx[nextp[i]] = kk, lki
+            nextp[i] += 1
+        li[nextp[kk]], lx[nextp[kk]] = kk, np.sqrt(d)
+        nextp[kk] += 1
+    return li, lx
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_numeric_cholesky_is_bit_for_bit_its_reference(seed):
+    """The kernels index unsigned for speed; the arithmetic must stay the reference's exactly
+    (a run's bits depend on it)."""
+    n = 40
+    pores, g = random_network(n, 60, seed)
+    perm = np.random.default_rng(seed).permutation(n).astype(np.int64)
+    diag, c_in, c_out, ia, ib, gi, m = throat_form(pores, g, n)
+    pinv = np.empty(n, np.int64)
+    pinv[perm] = np.arange(n)
+    e = pores.shape[0]
+    cp, ci, cx = np.empty(n + 1, np.int64), np.empty(n + e, np.int64), np.empty(n + e)
+    k.permute_upper(ia, ib, gi, m, diag, pinv, cp, ci, cx, np.empty(n, np.int64))
+    parent, cc, lp = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n + 1, np.int64)
+    lnz, _ = k.symbolic_cholesky(cp, ci, parent, cc, lp, np.empty(2 * n, np.int64))
+    li, lx = np.empty(lnz, np.int32), np.empty(lnz)  # int32 rows, as the solver keeps them
+    w = [np.empty(n, np.int64) for _ in range(3)]
+    assert k.numeric_cholesky(cp, ci, cx, parent, lp, li, lx, np.empty(n), *w) == 0
+    ref_li, ref_lx = _up_looking_reference(cp, ci, cx, parent, lp)
+    np.testing.assert_array_equal(li, ref_li)
+    assert np.array_equal(lx, ref_lx)  # bit for bit, not to a tolerance
+
+
 def test_cholesky_reports_a_singular_matrix():
     n = 6
     pores = np.array([[0, 1], [1, 2], [3, 4], [4, 5], [0, INLET]], dtype=np.int64)  # 3–5 float
