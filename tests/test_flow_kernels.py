@@ -97,7 +97,9 @@ def test_floating_pores_matches_connected_components(seed):
     np.testing.assert_array_equal(got, expect)
 
 
-def factorise(pores, g, n, perm):
+def factorise(pores, g, n, perm, row_dtype=np.int64, pattern=None):
+    """The kernels' factorisation of the network's L in the order ``perm``; ``pattern`` (a
+    dict, optional) receives C = upper(P L Pᵀ) and the elimination tree."""
     diag, c_in, c_out, ia, ib, gi, m = throat_form(pores, g, n)
     pinv = np.empty(n, np.int64)
     pinv[perm] = np.arange(n)
@@ -106,9 +108,11 @@ def factorise(pores, g, n, perm):
     k.permute_upper(ia, ib, gi, m, diag, pinv, cp, ci, cx, np.empty(n, np.int64))
     parent, cc, lp = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n + 1, np.int64)
     lnz, flops = k.symbolic_cholesky(cp, ci, parent, cc, lp, np.empty(2 * n, np.int64))
-    li, lx = np.empty(lnz, np.int64), np.empty(lnz)
+    li, lx = np.empty(lnz, row_dtype), np.empty(lnz)
     w = [np.empty(n, np.int64) for _ in range(3)]
     status = k.numeric_cholesky(cp, ci, cx, parent, lp, li, lx, np.empty(n), *w)
+    if pattern is not None:
+        pattern.update(cp=cp, ci=ci, cx=cx, parent=parent)
     return status, lp, li, lx, (diag, c_in, c_out, ia, ib, gi, m), flops
 
 
@@ -178,18 +182,11 @@ def test_numeric_cholesky_is_bit_for_bit_its_reference(seed):
     n = 40
     pores, g = random_network(n, 60, seed)
     perm = np.random.default_rng(seed).permutation(n).astype(np.int64)
-    diag, c_in, c_out, ia, ib, gi, m = throat_form(pores, g, n)
-    pinv = np.empty(n, np.int64)
-    pinv[perm] = np.arange(n)
-    e = pores.shape[0]
-    cp, ci, cx = np.empty(n + 1, np.int64), np.empty(n + e, np.int64), np.empty(n + e)
-    k.permute_upper(ia, ib, gi, m, diag, pinv, cp, ci, cx, np.empty(n, np.int64))
-    parent, cc, lp = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n + 1, np.int64)
-    lnz, _ = k.symbolic_cholesky(cp, ci, parent, cc, lp, np.empty(2 * n, np.int64))
-    li, lx = np.empty(lnz, np.int32), np.empty(lnz)  # int32 rows, as the solver keeps them
-    w = [np.empty(n, np.int64) for _ in range(3)]
-    assert k.numeric_cholesky(cp, ci, cx, parent, lp, li, lx, np.empty(n), *w) == 0
-    ref_li, ref_lx = _up_looking_reference(cp, ci, cx, parent, lp)
+    c = {}
+    # int32 rows, as the solver keeps them
+    status, lp, li, lx, _, _ = factorise(pores, g, n, perm, np.int32, pattern=c)
+    assert status == 0
+    ref_li, ref_lx = _up_looking_reference(c["cp"], c["ci"], c["cx"], c["parent"], lp)
     np.testing.assert_array_equal(li, ref_li)
     assert np.array_equal(lx, ref_lx)  # bit for bit, not to a tolerance
 
