@@ -67,6 +67,7 @@ __all__ = [
     "porosity",
     "porosity_area_fraction",
     "range_flatness",
+    "standard_error",
     "touching_pairs",
 ]
 
@@ -281,6 +282,15 @@ class HistogramStats:
     @property
     def widths(self) -> NDArray[np.float64]:
         return np.diff(self.edges)
+
+
+def standard_error(values: ArrayLike) -> float:
+    """Standard error of the mean of ``values`` (e.g. one quantity over realizations): the
+    sample standard deviation (ddof = 1) over √n; NaN for fewer than two values."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    if x.size < 2:
+        return float("nan")
+    return float(x.std(ddof=1) / math.sqrt(x.size))
 
 
 def _mean_and_se(table: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -679,7 +689,7 @@ def delta_sensitivity(
             max_peaks=max_peaks,
         )
         c = np.asarray(counts, dtype=np.float64)
-        se = float(c.std(ddof=1) / math.sqrt(c.size)) if c.size > 1 else float("nan")
+        se = standard_error(c)
         rows.append(
             DeltaRow(
                 delta=float(delta),
@@ -887,7 +897,7 @@ def bootstrap_inverse_log(
     for ph, k in zip(p, ks, strict=True):
         require(k.size >= 2, f"porosity {ph:g} has {k.size} realization(s): at least 2 needed")
     if sigma is None:
-        sig = np.array([k.std(ddof=1) / math.sqrt(k.size) for k in ks])
+        sig = np.array([standard_error(k) for k in ks])
     else:
         sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64).ravel(), p.shape).copy()
     require(

@@ -25,6 +25,7 @@ from porenet.analysis import (
     peak_uncertainty,
     porosity,
     range_flatness,
+    standard_error,
     touching_pairs,
 )
 from porenet.errors import InputError
@@ -353,6 +354,14 @@ def test_fit_errors():
         fit_inverse_log([0.5, 0.6], [1.0, 2.0], [0.1, 0.0])
     two = fit_inverse_log([0.5, 0.6], [1.0, 2.0])
     assert math.isnan(two.a_err)  # no degrees of freedom for a scaled covariance
+
+
+def test_standard_error_of_the_mean():
+    x = [1.0, 2.0, 4.0, 7.0]
+    assert standard_error(x) == pytest.approx(np.std(x, ddof=1) / 2.0, rel=1e-15)
+    assert standard_error(np.array([[1.0, 3.0]])) == pytest.approx(np.sqrt(2.0) / np.sqrt(2.0))
+    assert math.isnan(standard_error([5.0])) and math.isnan(standard_error([]))
+    assert standard_error([2.5, 2.5, 2.5]) == 0.0
 
 
 def test_bootstrap_of_identical_realizations_has_no_spread():

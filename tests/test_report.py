@@ -273,3 +273,23 @@ def test_fit_discussion_compares_the_bootstrap_with_the_scaled_errors():
     assert "A bootstrap over realizations (200 replicates" in text
     assert "the rest is the form's misfit" in text
     assert "bootstrap" not in _fit_discussion(fit)
+
+
+def test_fit_discussion_with_a_bootstrap_of_no_spread():
+    """A bootstrap whose replicates all agree (zero spread, e.g. identical realizations whose
+    means are exact): the page reports it instead of dividing by the zero spread."""
+    import numpy as np
+
+    from porenet.analysis import InverseLogBootstrap, inverse_log_model
+    from verification.report import _fit_discussion, kappa_fit
+
+    phi = np.linspace(0.57, 0.80, 9)
+    exact = inverse_log_model(phi, -0.1, -0.6)
+    kick = np.where(np.arange(9) % 2, 1.0, -1.0) * 0.05 * exact  # misfit: χ²-scaled errors
+    fit = kappa_fit(phi, exact + kick, 0.01 * exact)
+    assert not fit.absolute_sigma
+    p = fit.phi_divergence
+    boot = InverseLogBootstrap(20, 0.0, 0.0, 0.0, (fit.a, fit.a), (fit.b, fit.b), (p, p), 0)
+    text = _fit_discussion(fit, boot)
+    assert "A bootstrap over realizations (20 replicates" in text
+    assert "the rest is the form's misfit" in text

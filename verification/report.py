@@ -34,6 +34,7 @@ from porenet.analysis import (
     peak_uncertainty,
     range_flatness,
     relative_drift,
+    standard_error,
     touching_pairs,
 )
 from porenet.curve import PermeabilityCurve
@@ -243,9 +244,7 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
         stats[phi] = {
             "kappa_ratio_mean": float(k.mean()),
             "kappa_ratios": [float(v) for v in k],
-            "kappa_ratio_se": float(k.std(ddof=1) / np.sqrt(len(k)))
-            if len(k) > 1
-            else float("nan"),
+            "kappa_ratio_se": standard_error(k),
             "steps_mean": float(np.mean([s["steps"] for s in summaries])),
             "steady": int(sum(s["status"] == "steady" for s in summaries)),
             **_steady_steps(summaries),
@@ -270,7 +269,7 @@ def _steady_steps(summaries: list[dict]) -> dict:
     return {
         "steady_steps": steps,
         "steady_steps_mean": float(np.mean(steps)) if n else float("nan"),
-        "steady_steps_se": float(np.std(steps, ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
+        "steady_steps_se": standard_error(steps),
         "capped": [
             {"status": s["status"], "steps": int(s["steps"])}
             for s in summaries
@@ -1510,7 +1509,8 @@ def _fit_discussion(fit, bootstrap=None) -> str:
             f"the divergence porosity by ± {bootstrap.phi_divergence_std:.2g} (68 %: "
             f"{lo:.3g}–{hi:.3g}), a by ± {bootstrap.a_std:.2g} and b by ± {bootstrap.b_std:.2g}"
         )
-        ratio = fit.phi_divergence_err / bootstrap.phi_divergence_std
+        spread = bootstrap.phi_divergence_std
+        ratio = fit.phi_divergence_err / spread if spread > 0 else np.inf
         if not fit.absolute_sigma and ratio > 1.5:
             text += (
                 f": the realizations' scatter alone gives an error {ratio:.1f}× smaller than "
