@@ -71,14 +71,24 @@ def config(n: int, porosity: float, rule: str, path: str = "incremental") -> Sim
 def measure(sim: Simulation, steps: int, warmup: int = 20) -> dict:
     for _ in range(warmup):  # caches, first solver set-up, kernel loading and compiling
         sim.step()
-    for k in sim.timings:
-        sim.timings[k] = 0.0
-    stats0 = dict(sim._solver.stats)
-    fallbacks0 = sim.fallbacks
+    start = mark(sim)
     t0 = time.perf_counter()
     for _ in range(steps):
         sim.step()
-    wall = time.perf_counter() - t0
+    return step_row(sim, steps, time.perf_counter() - t0, start)
+
+
+def mark(sim: Simulation) -> tuple[dict, int]:
+    """Start a measurement: the split per part counts from zero; returns the solver's counters
+    and the fallbacks so far, for :func:`step_row`."""
+    for k in sim.timings:
+        sim.timings[k] = 0.0
+    return dict(sim._solver.stats), sim.fallbacks
+
+
+def step_row(sim: Simulation, steps: int, wall: float, start: tuple[dict, int]) -> dict:
+    """The table row of ``steps`` measured steps that took ``wall`` seconds since ``mark``."""
+    stats0, fallbacks0 = start
     n = len(sim.state.positions)
     return {
         "grains": n,
@@ -172,22 +182,16 @@ def interleaved(phase: str, steps: int, label: str, install, chunk: int = 50) ->
             for _ in range(20):
                 sims[name].step()
         wall = dict.fromkeys(sims, 0.0)
-        split = {name: dict.fromkeys(s.timings, 0.0) for name, s in sims.items()}
-        stats0 = {name: dict(s._solver.stats) for name, s in sims.items()}
+        start = {name: mark(s) for name, s in sims.items()}
         chunks = max(2, 2 * round(steps / (2 * chunk)))
         order = ("current", "baseline")
         for k in range(chunks):
             for name in order if k % 2 == 0 else order[::-1]:
                 install(name == "baseline")
-                sim = sims[name]
-                for key in sim.timings:
-                    sim.timings[key] = 0.0
                 t0 = time.perf_counter()
                 for _ in range(chunk):
-                    sim.step()
+                    sims[name].step()
                 wall[name] += time.perf_counter() - t0
-                for key, v in sim.timings.items():
-                    split[name][key] += v
     finally:
         install(False)
     done = chunks * chunk
@@ -196,28 +200,17 @@ def interleaved(phase: str, steps: int, label: str, install, chunk: int = 50) ->
     )
     rows = []
     for name, sim in sims.items():
-        n = len(sim.state.positions)
-        rows.append(
-            {
-                "grains": n,
-                "steps": done,
-                "steps_per_s": done / wall[name],
-                "ms_per_step": wall[name] / done * 1e3,
-                "us_per_grain_step": wall[name] / done / n * 1e6,
-                "split_ms": {k: v / done * 1e3 for k, v in split[name].items()},
-                "contacts_per_step": float(np.mean(sim.series["contacts"][-done:])),
-                "solver": {
-                    k: (sim._solver.stats[k] - stats0[name][k]) / done for k in stats0[name]
-                },
-                "phase": phase,
-                "rule": "stop",
-                "side": 40,
-                "path": "incremental",
-                "flow": "current" if name == "current" else label,
-                "interleaved": True,
-                "identical": identical,
-            }
+        row = step_row(sim, done, wall[name], start[name])
+        row.update(
+            phase=phase,
+            rule="stop",
+            side=40,
+            path="incremental",
+            flow="current" if name == "current" else label,
+            interleaved=True,
+            identical=identical,
         )
+        rows.append(row)
     return rows
 
 
