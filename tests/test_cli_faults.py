@@ -530,12 +530,17 @@ def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path):
     (steady-state measure exactly 0) after 1400–4300 steps, a few seconds, so a tiny
     ``steady_tol`` did not prevent it, and a queued run then started legitimately before the
     interrupt (the third folder this test once found in CI). A steady-state window longer
-    than the step cap does: the measure stays undefined."""
+    than the step cap does: the measure stays undefined.
+
+    The sweep starts with Ctrl-C at its default disposition: a test suite launched in the
+    background (``nohup … &``) inherits SIGINT ignored, and a process that starts so rightly
+    keeps ignoring it (only the workers' deferred-signal blocks would then see the signal)."""
     out = tmp_path / "s"
     proc = _cli(
         "sweep", "--grains", "8", "--set", "run.checkpoint_every=5", "--set",
         "run.steady_window=1000000", "--porosity", "0.6,0.65,0.7", "--realizations", "2",
         "--jobs", "2", "--max-steps", "100000", "--out", str(out), start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     t0 = time.monotonic()
     while len(list(out.glob("*/seed_*/checkpoint.npz"))) < 2:
