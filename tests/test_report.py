@@ -97,6 +97,12 @@ def test_tiny_report_end_to_end(tmp_path):
     for q in ("most frequent angle, φ = 0.57", "preferred angle, φ = 0.71", "fit a", "fit b"):
         assert q in quantities
     assert sum(q.startswith("steps to the steady state") for q in quantities) == 3
+    assert all(  # (this tiny preset's runs are capped: "no run steady")
+        "range" in c["ours"] or "no run steady" in c["ours"]
+        for c in numbers["comparison"]
+        if "steps to the steady" in c["quantity"]
+    )
+    assert "| φ | runs steady | steps to steady (mean ± s.e.) | range |" in text
     # at 0.80 (the paper's statement) for all pairs and away from the lines; at 0.57 and 0.71
     # for comparison
     assert sum(q.startswith("flatness of N(α) over 50°–130°") for q in quantities) == 4
@@ -293,3 +299,27 @@ def test_fit_discussion_with_a_bootstrap_of_no_spread():
     text = _fit_discussion(fit, boot)
     assert "A bootstrap over realizations (20 replicates" in text
     assert "the rest is the form's misfit" in text
+
+
+def test_steps_to_steady_carry_their_range_and_the_papers_place_in_it():
+    """The steps table and the comparison give the range over realizations beside mean ± s.e.
+    (five heavy-tailed counts make the s.e. a poor measure of spread), and the discussion says
+    where the paper's count lies against it."""
+    from verification.report import PAPER, _range_sentence, _steady_steps
+
+    sums = [{"status": "steady", "steps": n} for n in (5000, 9000, 6000)]
+    sums.append({"status": "step cap", "steps": 300000})
+    st = _steady_steps(sums)
+    assert st["steady_steps_range"] == [5000, 9000] and st["steady_steps"] == [5000, 9000, 6000]
+    assert [c["steps"] for c in st["capped"]] == [300000]
+    assert _steady_steps([{"status": "step cap", "steps": 10}])["steady_steps_range"] is None
+    lo_phi, hi_phi = min(PAPER["steps"]), max(PAPER["steps"])
+    n_lo, n_hi = PAPER["steps"][lo_phi], PAPER["steps"][hi_phi]
+    kstats = {
+        lo_phi: {"steady_steps_range": [n_lo - 10, n_lo + 10]},
+        hi_phi: {"steady_steps_range": [n_hi // 4, n_hi // 2]},
+    }
+    text = _range_sentence(kstats, [lo_phi, hi_phi])
+    assert f"within the range of our realizations at φ = {lo_phi:.2f}" in text
+    assert f"above every one of our realizations at φ = {hi_phi:.2f}" in text
+    assert "below" not in text

@@ -263,13 +263,17 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
 
 
 def _steady_steps(summaries: list[dict]) -> dict:
-    """Steps to the steady state (mean ± s.e. over the steady runs) and the capped runs."""
+    """Steps to the steady state (mean ± s.e. and the range over the steady runs) and the
+    capped runs. The range is reported beside the s.e. because five realizations of a
+    heavy-tailed count (51876–159040 steps at φ = 0.80 in one computation) make the s.e. a poor
+    measure of the spread."""
     steps = [int(s["steps"]) for s in summaries if s["status"] == "steady"]
     n = len(steps)
     return {
         "steady_steps": steps,
         "steady_steps_mean": float(np.mean(steps)) if n else float("nan"),
         "steady_steps_se": standard_error(steps),
+        "steady_steps_range": [min(steps), max(steps)] if n else None,
         "capped": [
             {"status": s["status"], "steps": int(s["steps"])}
             for s in summaries
@@ -481,7 +485,11 @@ def comparison_rows(
             ours = f"{mean:.0f}" + (
                 f" ± {v['steady_steps_se']:.0f}" if np.isfinite(v["steady_steps_se"]) else ""
             )
-            verdict = f"{mean / paper_steps:.2f} × the paper's"
+            lo, hi = v["steady_steps_range"]
+            ours += f", range {lo}–{hi}"
+            verdict = f"{mean / paper_steps:.2f} × the paper's" + _outside_range(
+                paper_steps, lo, hi
+            )
         else:
             mean, ours, verdict = float("nan"), "no run steady", "—"
         add(
@@ -1085,7 +1093,7 @@ def _markdown(r: ReportData) -> str:
         "that averages over realizations includes them (their state at the cap).",
         "",
         _md_table(
-            ["φ", "runs steady", "steps to steady (mean ± s.e.)", "capped runs", "paper"],
+            ["φ", "runs steady", "steps to steady (mean ± s.e.)", "range", "capped runs", "paper"],
             [
                 [
                     f"{p:.2f}",
@@ -1095,6 +1103,7 @@ def _markdown(r: ReportData) -> str:
                         if v["steady"] > 1
                         else (f"{v['steady_steps_mean']:.0f}" if v["steady"] else "—")
                     ),
+                    "–".join(map(str, v["steady_steps_range"])) if v["steady"] > 1 else "—",
                     ", ".join(f"{c['status']} at {c['steps']}" for c in v["capped"]) or "none",
                     PAPER["steps"].get(p, "—"),
                 ]
@@ -1578,6 +1587,32 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
     )
 
 
+def _range_sentence(kstats: dict, porosities) -> str:
+    """Where the paper's step counts lie against the range of our realizations."""
+    where: dict[str, list[str]] = {"above": [], "below": [], "within": []}
+    for p in porosities:
+        lo, hi = kstats[p]["steady_steps_range"]
+        n = PAPER["steps"][p]
+        key = "above" if n > hi else ("below" if n < lo else "within")
+        where[key].append(f"{p:.2f} ({lo}–{hi} against {n})")
+    parts = [
+        f"{'within the range' if key == 'within' else key + ' every one'} of our "
+        f"realizations at φ = {', '.join(items)}"
+        for key, items in where.items()
+        if items
+    ]
+    return ("; the paper's count lies " + "; ".join(parts)) if parts else ""
+
+
+def _outside_range(value: float, lo: float, hi: float) -> str:
+    """'' when ``value`` lies in [lo, hi]; else where it lies against every realization."""
+    if value > hi:
+        return "; above every realization"
+    if value < lo:
+        return "; below every realization"
+    return ""
+
+
 def _steps_discussion(kstats: dict, sens_steps: dict) -> str | None:
     """Steps to steady against the paper's, and how step counts scale with Δt."""
     ratios = {
@@ -1590,6 +1625,7 @@ def _steps_discussion(kstats: dict, sens_steps: dict) -> str | None:
     text = (
         "Steps to the steady state: ours are "
         + ", ".join(f"{r:.2f}× the paper's at φ = {p:.2f}" for p, r in ratios.items())
+        + _range_sentence(kstats, ratios)
         + ". A step count is not a property of the model alone: it scales with the time step "
         "and with the steady-state tolerance, and the paper gives neither (its Δt is "
         "'sufficiently small' for the pattern to be invariant, and a run stops 'when the "
