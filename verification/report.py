@@ -1607,9 +1607,9 @@ def _range_sentence(kstats: dict, porosities) -> str:
 def _outside_range(value: float, lo: float, hi: float) -> str:
     """'' when ``value`` lies in [lo, hi]; else where it lies against every realization."""
     if value > hi:
-        return "; above every realization"
+        return "; the paper's count lies above every realization"
     if value < lo:
-        return "; below every realization"
+        return "; the paper's count lies below every realization"
     return ""
 
 
