@@ -411,13 +411,45 @@ def pcg(
     Workspace r, z, pvec, q (n) and y (nf). Returns (iterations, ‖r‖₂, status): status 1
     converged, 0 iteration cap, −1 breakdown (pᵀLp ≤ 0 or a non-finite value: not SPD).
     """
+    ei = np.empty(0, np.int64)
+    ef = np.empty(0, np.float64)
+    return _pcg(
+        ia, ib, gi, m, diag, b, x, atol, max_it, lp, li, lx, dinv, perm, r, z, pvec, q, y,
+        False, ei, ei, ef, ef, 0, ef, ef,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def smoothed_pcg(
+    ia, ib, gi, m, diag, b, x, atol, max_it, lp, li, lx, dinv, perm, r, z, pvec, q, y,
+    indptr, indices, data, ldinv, sweeps, t, u,
+):  # pragma: no cover - compiled  # fmt: skip
+    """:func:`pcg` with the factor wrapped in Gauss–Seidel smoothing on the current matrix
+    (:func:`smoothed_precondition`); (indptr, indices, data) its off-diagonal CSR from
+    :func:`offdiagonal_csr`, ``ldinv`` = 1/diag, workspace t, u (n)."""
+    return _pcg(
+        ia, ib, gi, m, diag, b, x, atol, max_it, lp, li, lx, dinv, perm, r, z, pvec, q, y,
+        True, indptr, indices, data, ldinv, sweeps, t, u,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _pcg(
+    ia, ib, gi, m, diag, b, x, atol, max_it, lp, li, lx, dinv, perm, r, z, pvec, q, y,
+    smooth, indptr, indices, data, ldinv, sweeps, t, u,
+):  # pragma: no cover - compiled  # fmt: skip
     n = b.shape[0]
     rnorm = residual(ia, ib, gi, m, diag, x, b, r)
     if rnorm <= atol:
         return 0, rnorm, 1
     if not np.isfinite(rnorm):
         return 0, rnorm, -1
-    _precondition(lp, li, lx, dinv, perm, diag, r, z, y)
+    if smooth:
+        smoothed_precondition(
+            lp, li, lx, dinv, perm, diag, indptr, indices, data, ldinv, sweeps, r, z, t, u, y
+        )
+    else:
+        _precondition(lp, li, lx, dinv, perm, diag, r, z, y)
     for i in range(n):
         pvec[i] = z[i]
     rz = _dot(r, z)
@@ -434,13 +466,96 @@ def pcg(
             return it, rnorm, 1
         if not np.isfinite(rnorm):
             return it, rnorm, -1
-        _precondition(lp, li, lx, dinv, perm, diag, r, z, y)
+        if smooth:
+            smoothed_precondition(
+                lp, li, lx, dinv, perm, diag, indptr, indices, data, ldinv, sweeps, r, z, t, u, y
+            )
+        else:
+            _precondition(lp, li, lx, dinv, perm, diag, r, z, y)
         rz_new = _dot(r, z)
         beta = rz_new / rz
         rz = rz_new
         for i in range(n):
             pvec[i] = z[i] + beta * pvec[i]
     return max_it, rnorm, 0
+
+
+# --------------------------------------------------------------------------------------------
+# Gauss–Seidel smoothing around a lagged factor (large networks, see flow._LaggedCholeskyCG)
+
+
+@njit(cache=True)
+def offdiagonal_csr(ia, ib, gi, m, indptr, indices, data, cursor):  # pragma: no cover
+    """The off-diagonal part of L (entries −g) in CSR, from the internal throats.
+
+    ``indptr`` (n+1), ``indices``/``data`` (capacity 2m), ``cursor`` (n) workspace. A row
+    lists its throats in throat order; parallel throats stay separate entries (they add up in
+    every product)."""
+    n = indptr.shape[0] - 1
+    for i in range(n + 1):
+        indptr[i] = 0
+    for k in range(m):
+        indptr[ia[k] + 1] += 1
+        indptr[ib[k] + 1] += 1
+    for i in range(n):
+        indptr[i + 1] += indptr[i]
+        cursor[i] = indptr[i]
+    for k in range(m):
+        a = ia[k]
+        b = ib[k]
+        p = cursor[a]
+        indices[p] = b
+        data[p] = -gi[k]
+        cursor[a] = p + 1
+        p = cursor[b]
+        indices[p] = a
+        data[p] = -gi[k]
+        cursor[b] = p + 1
+
+
+@njit(cache=True)
+def gauss_seidel(indptr, indices, data, ldinv, b, x, forward):  # pragma: no cover - compiled
+    """One Gauss–Seidel sweep on (D + O) x = b in place (O off-diagonal CSR, ``ldinv`` = 1/D):
+    rows in increasing order when ``forward``, else in decreasing order."""
+    n = ldinv.shape[0]
+    for k in range(n):
+        i = k if forward else n - 1 - k
+        s = b[i]
+        for p in range(np.uint64(indptr[i]), np.uint64(indptr[i + 1])):
+            s -= data[p] * x[np.uint64(indices[p])]
+        x[i] = s * ldinv[i]
+
+
+@njit(cache=True)
+def csr_residual(indptr, indices, data, diag, b, x, r):  # pragma: no cover - compiled
+    """r = b − (D + O) x."""
+    for i in range(diag.shape[0]):
+        s = b[i] - diag[i] * x[i]
+        for p in range(np.uint64(indptr[i]), np.uint64(indptr[i + 1])):
+            s -= data[p] * x[np.uint64(indices[p])]
+        r[i] = s
+
+
+@njit(cache=True)
+def smoothed_precondition(
+    lp, li, lx, dinv, perm, diag, indptr, indices, data, ldinv, sweeps, r, z, t, u, y
+):  # pragma: no cover - compiled
+    """z = B r: a forward Gauss–Seidel sweep on L z = r from zero, the factor's correction
+    z += M⁻¹ (r − L z), a backward sweep. With M SPD and the backward sweep the transpose of
+    the forward one, B is symmetric positive definite (a symmetric multiplicative
+    combination), as CG needs; it damps the high-frequency error that the lagged factor leaves
+    behind where conductances changed since it was made."""
+    n = r.shape[0]
+    for i in range(n):
+        z[i] = 0.0
+    for _ in range(sweeps):
+        gauss_seidel(indptr, indices, data, ldinv, r, z, True)
+    csr_residual(indptr, indices, data, diag, r, z, t)
+    _precondition(lp, li, lx, dinv, perm, diag, t, u, y)
+    for i in range(n):
+        z[i] += u[i]
+    for _ in range(sweeps):
+        gauss_seidel(indptr, indices, data, ldinv, r, z, False)
 
 
 @njit(cache=True)

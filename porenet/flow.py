@@ -387,6 +387,26 @@ class _LaggedCholeskyCG:
     FACTOR_ENTRY_UNITS = 27.0
     SOLVE_ENTRY_UNITS = 5.7
     VECTOR_UNITS = 1.2
+    #: factor entries from which CG applies the factor smoothed (``_k.smoothed_pcg``) and
+    #: stored in single precision. In large networks a factorisation costs hundreds of CG
+    #: iterations, so the factor is lagged for many steps, and the iterations, which the
+    #: lagged factor needs for the conductances that changed since it was made, are the cost:
+    #: Gauss–Seidel sweeps on the current matrix before and after it halve them or better
+    #: (free phase per step: 14.2 → 7.7 at 100×100 grains, 19.2 → 7.7 at 200×200, 21 → 11 at
+    #: 400×400 with one sweep), and single precision makes each factor solve ≈ 15 % cheaper
+    #: (memory traffic; the factor is only a preconditioner, and a lagged one is a far coarser
+    #: approximation than 1e-7). At 40×40 grains (3.8e4 entries) the factor is refreshed nearly
+    #: every step and smoothing does not pay (measured ×0.97); at 100×100 (3.4e5–3.8e5) it
+    #: does (×1.29 per step). The threshold sits between, at 5× the 40×40 factor, so that no
+    #: 40×40 run changes path (a stale ordering fills the factor by far less: 2.2 M against
+    #: 1.2 M flops per factorisation after 200 free steps; docs/flow.md).
+    SMOOTHED_FROM_ENTRIES = 200_000
+    #: Gauss–Seidel sweeps before and after the factor in the smoothed path
+    SMOOTHING_SWEEPS = 2
+    #: work units per internal throat of the smoothing in one iteration: 2·SMOOTHING_SWEEPS
+    #: sweeps and a residual over the 2m off-diagonal entries, each entry priced as one of the
+    #: factor's in a triangular sweep (SOLVE_ENTRY_UNITS / 2)
+    SMOOTHING_UNITS = (2 * SMOOTHING_SWEEPS + 1) * 2 * SOLVE_ENTRY_UNITS / 2
 
     def __init__(self, n: int, e: int) -> None:
         self._allocate_system(n, e)
@@ -400,6 +420,8 @@ class _LaggedCholeskyCG:
         self._allocate_factor(n)
         self.li = np.empty(0, np.int32)
         self.lx = np.empty(0, np.float64)
+        self.smoothed = False  # the factor is applied smoothed, from lx_single (see above)
+        self.lx_single = np.empty(0, np.float32)
         self.orderings = 0
         self.factored = False
         self.symbolic_valid = False  # lp/parent/colcount describe the current topology
@@ -432,6 +454,8 @@ class _LaggedCholeskyCG:
         self.ci = np.empty(n + e, i8)
         self.cx = np.empty(n + e, f8)
         self.work_i = np.empty((3, 2 * n), i8)
+        # the smoothed path: off-diagonal CSR of L, 1/diag, workspace (allocated on first use)
+        self.csr: tuple[np.ndarray, ...] | None = None
 
     def _allocate_factor(self, n: int) -> None:
         """Buffers of a factor of size n (except its entries li, lx, sized by the analysis)."""
@@ -518,7 +542,6 @@ class _LaggedCholeskyCG:
                 self.li = np.empty(cap, np.int32)  # 4-byte rows: less memory traffic per solve
                 self.lx = np.empty(cap, np.float64)
             self.factor_cost = self._factor_cost(lnz, flops)
-            self.iteration_cost = self.SOLVE_ENTRY_UNITS * lnz + self.VECTOR_UNITS * (self.m + n)
             self.symbolic_valid = True
         self._add_ordering_excess(self.factor_cost - self.ordering_cost)
         w = self.work_i
@@ -542,6 +565,12 @@ class _LaggedCholeskyCG:
                 f"of {n} (the matrix is not positive definite)"
             )
         _k.inverse_diagonal(self.lp, self.lx, self.dinv)
+        self.smoothed = self.lnz >= self.SMOOTHED_FROM_ENTRIES
+        if self.smoothed:
+            if self.lx_single.size < self.lnz:
+                self.lx_single = np.empty(self.li.size, np.float32)
+            self.lx_single[: self.lnz] = self.lx[: self.lnz]
+        self.iteration_cost = self._iteration_cost()
         self.factored = True
         self.start_cycle()
 
@@ -577,6 +606,13 @@ class _LaggedCholeskyCG:
         """Work units of a factorisation with nnz(L) = ``lnz`` and Σc² = ``flops``."""
         return float(flops) + self.FACTOR_ENTRY_UNITS * float(lnz)
 
+    def _iteration_cost(self) -> float:
+        """Work units of one CG iteration with the current factor (and smoothing, if on)."""
+        cost = self.SOLVE_ENTRY_UNITS * self.lnz + self.VECTOR_UNITS * (self.m + self.n)
+        if self.smoothed:
+            cost += self.SMOOTHING_UNITS * self.m
+        return cost
+
     def _add_ordering_excess(self, work: float) -> None:
         """Account work spent beyond (or, if negative, saved against) the ordering's own fill;
         the total never goes below zero, so a stretch of lower fill (pores lost at a line,
@@ -592,6 +628,8 @@ class _LaggedCholeskyCG:
         return excess > self.ORDERING_PRICE * self.ordering_cost
 
     def cg(self, atol: float, max_it: int) -> tuple[int, float, int]:
+        if self.smoothed:
+            return self._smoothed_cg(atol, max_it)
         r, z, pv, q = self.work_f
         y = self.y
         its, rnorm, status = _k.pcg(
@@ -615,6 +653,28 @@ class _LaggedCholeskyCG:
             q,
             y,
         )
+        return int(its), float(rnorm), int(status)
+
+    def _smoothed_cg(self, atol: float, max_it: int) -> tuple[int, float, int]:
+        """CG with the single-precision factor wrapped in Gauss–Seidel sweeps on the current
+        matrix (its off-diagonal CSR rebuilt from the throats, O(m))."""
+        n, m = self.n, self.m
+        if self.csr is None or self.csr[1].size < 2 * m:
+            e = max(m, self.e)
+            f8, i8 = np.float64, np.int64
+            self.csr = (
+                np.empty(n + 1, i8), np.empty(2 * e, i8), np.empty(2 * e, f8), np.empty(n, i8),
+                np.empty(n, f8), np.empty((2, n), f8),
+            )  # fmt: skip
+        indptr, indices, data, cursor, ldinv, tu = self.csr
+        _k.offdiagonal_csr(self.ia, self.ib, self.gi, m, indptr, indices, data, cursor)
+        np.divide(1.0, self.diag, out=ldinv)
+        r, z, pv, q = self.work_f
+        its, rnorm, status = _k.smoothed_pcg(
+            self.ia, self.ib, self.gi, m, self.diag, self.rhs, self.x, atol, max_it,
+            self.lp, self.li, self.lx_single, self.dinv, self.perm, r, z, pv, q, self.y,
+            indptr, indices, data, ldinv, self.SMOOTHING_SWEEPS, tu[0], tu[1],
+        )  # fmt: skip
         return int(its), float(rnorm), int(status)
 
     def true_residual(self) -> float:

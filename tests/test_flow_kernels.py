@@ -257,6 +257,116 @@ def test_pcg_with_a_factor_of_another_size(n_system):
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9)
 
 
+def test_offdiagonal_csr_matches_scipy():
+    n = 31
+    pores, g = random_network(n, 40, 8)
+    L, _, _ = dense_reference(pores, g, n)
+    diag, c_in, c_out, ia, ib, gi, m = throat_form(pores, g, n)
+    indptr, cursor = np.empty(n + 1, np.int64), np.empty(n, np.int64)
+    indices, data = np.empty(2 * m, np.int64), np.empty(2 * m)
+    k.offdiagonal_csr(ia, ib, gi, m, indptr, indices, data, cursor)
+    off = sp.csr_matrix((data, indices, indptr), shape=(n, n)).toarray()  # (sums duplicates)
+    np.testing.assert_allclose(off, L - np.diag(np.diag(L)), rtol=1e-14, atol=0)
+    assert indptr[-1] == 2 * m  # parallel throats stay separate entries
+
+
+def _dense_gauss_seidel(a, b, x, forward):
+    x = x.copy()
+    rows = range(len(b)) if forward else range(len(b) - 1, -1, -1)
+    for i in rows:
+        x[i] = (b[i] - a[i] @ x + a[i, i] * x[i]) / a[i, i]
+    return x
+
+
+def _smoothing_operands(n, seed):
+    pores, g = random_network(n, 40, seed)
+    L, c_in, c_out = dense_reference(pores, g, n)
+    diag, c_in, c_out, ia, ib, gi, m = throat_form(pores, g, n)
+    indptr, cursor = np.empty(n + 1, np.int64), np.empty(n, np.int64)
+    indices, data = np.empty(2 * m, np.int64), np.empty(2 * m)
+    k.offdiagonal_csr(ia, ib, gi, m, indptr, indices, data, cursor)
+    return L, (pores, g), (diag, c_in, c_out, ia, ib, gi, m), (indptr, indices, data)
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_gauss_seidel_and_csr_residual_match_numpy(forward):
+    n = 27
+    L, _, (diag, *_), (indptr, indices, data) = _smoothing_operands(n, 9)
+    rng = np.random.default_rng(2)
+    b, x0 = rng.standard_normal(n), rng.standard_normal(n)
+    x = x0.copy()
+    k.gauss_seidel(indptr, indices, data, 1.0 / diag, b, x, forward)
+    np.testing.assert_allclose(x, _dense_gauss_seidel(L, b, x0, forward), rtol=1e-12)
+    r = np.empty(n)
+    k.csr_residual(indptr, indices, data, diag, b, x0, r)
+    np.testing.assert_allclose(r, b - L @ x0, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("lx_dtype", [np.float64, np.float32])
+def test_smoothed_preconditioner_is_its_definition_and_symmetric_positive_definite(lx_dtype):
+    """B r = GS_b(GS_f(r) + M⁻¹(r − L GS_f(r))), with M a lagged factor (of other
+    conductances, stored in single or double precision): checked against dense numpy, and B
+    symmetric positive definite, as CG needs."""
+    n = 26
+    L, (pores, g), (diag, *_), (indptr, indices, data) = _smoothing_operands(n, 10)
+    g_lag = g * np.exp(0.5 * np.random.default_rng(3).standard_normal(g.size))
+    perm = np.random.default_rng(4).permutation(n).astype(np.int64)
+    status, lp, li, lx, _, _ = factorise(pores, g_lag, n, perm)
+    assert status == 0
+    M, _, _ = dense_reference(pores, g_lag, n)
+    dinv = np.empty(n)
+    k.inverse_diagonal(lp, lx, dinv)
+    lx = lx.astype(lx_dtype)
+    tol = 1e-12 if lx_dtype == np.float64 else 1e-5
+
+    def apply(r, sweeps):
+        z, t, u, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        k.smoothed_precondition(
+            lp, li, lx, dinv, perm, diag, indptr, indices, data, 1.0 / diag, sweeps,
+            r, z, t, u, y,
+        )  # fmt: skip
+        return z
+
+    for sweeps in (1, 2):
+        B = np.column_stack([apply(e, sweeps) for e in np.eye(n)])
+        r = np.random.default_rng(sweeps).standard_normal(n)
+        z = np.zeros(n)
+        for _ in range(sweeps):
+            z = _dense_gauss_seidel(L, r, z, True)
+        z = z + np.linalg.solve(M, r - L @ z)
+        for _ in range(sweeps):
+            z = _dense_gauss_seidel(L, r, z, False)
+        np.testing.assert_allclose(B @ r, z, rtol=tol, atol=tol * np.abs(z).max())
+        np.testing.assert_allclose(B, B.T, rtol=0, atol=tol * np.abs(B).max())
+        assert np.linalg.eigvalsh(0.5 * (B + B.T)).min() > 0.0
+
+
+def test_smoothed_pcg_converges_in_fewer_iterations_than_the_lagged_factor_alone():
+    """Both reach numpy's solution; smoothing the lagged factor saves iterations."""
+    n = 60
+    L, (pores, g), (diag, c_in, c_out, ia, ib, gi, m), csr = _smoothing_operands(n, 11)
+    g_lag = g * np.exp(0.5 * np.random.default_rng(5).standard_normal(g.size))
+    perm = np.arange(n, dtype=np.int64)
+    _, lp, li, lx, _, _ = factorise(pores, g_lag, n, perm)
+    dinv = np.empty(n)
+    k.inverse_diagonal(lp, lx, dinv)
+    b = 2.0 * c_in + 0.5 * c_out
+    ws = [np.empty(n) for _ in range(5)]
+    x_plain, x_smooth = np.zeros(n), np.zeros(n)
+    its_plain, _, st_plain = k.pcg(
+        ia, ib, gi, m, diag, b, x_plain, 1e-13, 500, lp, li, lx, dinv, perm, *ws
+    )
+    its_smooth, rnorm, st_smooth = k.smoothed_pcg(
+        ia, ib, gi, m, diag, b, x_smooth, 1e-13, 500, lp, li, lx.astype(np.float32), dinv,
+        perm, *ws, *csr, 1.0 / diag, 2, np.empty(n), np.empty(n),
+    )  # fmt: skip
+    assert st_plain == 1 and st_smooth == 1 and rnorm <= 1e-13
+    exact = np.linalg.solve(L, b)
+    np.testing.assert_allclose(x_smooth, exact, rtol=1e-9)
+    np.testing.assert_allclose(x_plain, exact, rtol=1e-9)
+    assert its_smooth < its_plain
+
+
 def test_throat_flows_match_numpy():
     n = 17
     pores, g = random_network(n, 20, 3)
@@ -348,8 +458,17 @@ def networks(sim, seq):
     return out
 
 
+@pytest.fixture(params=["plain", "smoothed"])
+def factor_path(request, monkeypatch):
+    """The compiled solver's two ways of applying its factor: plain (the default below
+    SMOOTHED_FROM_ENTRIES factor entries) and smoothed in single precision (forced here)."""
+    if request.param == "smoothed":
+        monkeypatch.setattr(_LaggedCholeskyCG, "SMOOTHED_FROM_ENTRIES", 0)
+    return request.param
+
+
 @requires_petsc
-def test_compiled_solver_reproduces_scipy_lu_over_a_run(run_sequence):
+def test_compiled_solver_reproduces_scipy_lu_over_a_run(run_sequence, factor_path):
     from porenet.triangulation import triangulate
 
     sim, seq = run_sequence
@@ -385,6 +504,7 @@ def test_compiled_solver_reproduces_scipy_lu_over_a_run(run_sequence):
         prev = th.pores
     assert changed >= 5  # the sequence really flips edges
     assert fast.stats["topology_builds"] >= changed
+    assert fast._compiled.smoothed == (factor_path == "smoothed")
 
 
 def _split_throat(th, g, n, t):
@@ -404,7 +524,9 @@ def _split_throat(th, g, n, t):
 
 
 @requires_petsc
-def test_compiled_solver_keeps_its_factor_and_ordering_when_pores_come_and_go(run_sequence):
+def test_compiled_solver_keeps_its_factor_and_ordering_when_pores_come_and_go(
+    run_sequence, factor_path
+):
     """Pores gained or lost at a line resize the system; the solver keeps its lagged factor
     and ordering (extended, not redone) and still matches scipy's LU."""
     sim, seq = run_sequence
