@@ -19,6 +19,9 @@ Kernels:
   factor, and the two triangular solves.
 * :func:`pcg` — conjugate gradients on the CSR matrix, preconditioned by the factor above,
   warm-started, stopping on the recursively updated (unpreconditioned) residual norm.
+* :func:`smoothed_pcg` — the same CG with the factor applied between Gauss–Seidel sweeps on
+  the current matrix (:func:`smoothed_precondition`, over the off-diagonal CSR of
+  :func:`offdiagonal_csr`; :func:`gauss_seidel`, :func:`csr_residual`): the large-network path.
 * :func:`throat_geometry` — widths, lengths, directions and barycentres of all throats in
   one pass (the arithmetic of :func:`porenet.throats.build_throats`).
 

@@ -392,8 +392,8 @@ class _LaggedCholeskyCG:
     #: iterations, so the factor is lagged for many steps, and the iterations, which the
     #: lagged factor needs for the conductances that changed since it was made, are the cost:
     #: Gauss–Seidel sweeps on the current matrix before and after it halve them or better
-    #: (free phase per step: 14.2 → 7.7 at 100×100 grains, 19.2 → 7.7 at 200×200, 21 → 11 at
-    #: 400×400 with one sweep), and single precision makes each factor solve ≈ 15 % cheaper
+    #: (free phase per step: 14.2 → 7.7 at 100×100 grains, 19.2 → 7.7 at 200×200, 21 → 8.2 at
+    #: 400×400), and single precision makes each factor solve ≈ 15 % cheaper
     #: (memory traffic; the factor is only a preconditioner, and a lagged one is a far coarser
     #: approximation than 1e-7). At 40×40 grains (3.8e4 entries) the factor is refreshed nearly
     #: every step and smoothing does not pay (measured ×0.97); at 100×100 (3.4e5–3.8e5) it
