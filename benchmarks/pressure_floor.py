@@ -25,11 +25,7 @@ factorisation with its analysis, measured on the first recorded system by
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,9 +36,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import network_step as nb  # noqa: E402
-from pressure_work_units import measure  # noqa: E402
+from pressure_work_units import measure, write_results  # noqa: E402
 
-from porenet.io import git_commit, versions, write_text_atomic  # noqa: E402
 from porenet.simulation import Simulation  # noqa: E402
 
 RTOLS = (1e-12, 1e-9, 1e-6)
@@ -195,19 +190,7 @@ def main() -> None:
             f"  ({label}: one CG iteration {it_ms:.3f} ms, one factorisation with its analysis "
             f"{factor_ms:.3f} ms)"
         )
-    out = {
-        "benchmark": "pressure_floor",
-        "rows": rows,
-        "costs": costs,
-        "commit": git_commit(),
-        "versions": versions(),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-        "load_average": list(os.getloadavg()),
-        "argv": sys.argv,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
-    write_text_atomic(args.out, json.dumps(out, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, "pressure_floor", {"rows": rows, "costs": costs})
 
 
 if __name__ == "__main__":

@@ -165,6 +165,23 @@ def fit(rows: list[dict]) -> dict:
     }
 
 
+def write_results(path: Path, benchmark: str, payload: dict) -> None:
+    """The benchmark's JSON (``payload`` with the provenance: commit, versions, machine, load,
+    command, date), written atomically."""
+    out = {
+        "benchmark": benchmark,
+        **payload,
+        "commit": git_commit(),
+        "versions": versions(),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "load_average": list(os.getloadavg()),
+        "argv": sys.argv,
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    write_text_atomic(path, json.dumps(out, indent=1) + "\n")
+    print(f"wrote {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=30)
@@ -199,20 +216,7 @@ def main() -> None:
         f"  largest relative misfit: factorisation {f['factor_model_error']:.2f}, "
         f"iteration {f['iteration_model_error']:.2f}"
     )
-    out = {
-        "benchmark": "pressure_work_units",
-        "rows": rows,
-        "fit": f,
-        "used": used,
-        "commit": git_commit(),
-        "versions": versions(),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-        "load_average": list(os.getloadavg()),
-        "argv": sys.argv,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
-    write_text_atomic(args.out, json.dumps(out, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, "pressure_work_units", {"rows": rows, "fit": f, "used": used})
 
 
 if __name__ == "__main__":
