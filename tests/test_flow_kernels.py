@@ -725,3 +725,24 @@ def test_the_ordering_check_prices_a_factorisation_as_the_solver_does(run_sequen
     assert cs.orderings == 1 and cs.ordering_excess == 0.0
     cs._add_ordering_excess(-1e9)  # lower fill saves nothing up
     assert cs.ordering_excess == 0.0
+
+
+@requires_petsc
+@pytest.mark.parametrize("porosity", [0.57, 0.80])
+def test_the_papers_40x40_runs_stay_on_the_plain_factor_path(porosity):
+    """The smoothed large-network path starts at SMOOTHED_FROM_ENTRIES factor entries; the
+    paper's 40×40 runs must not reach it (their factor is ≈ 4e4 entries), or their bits, and
+    the committed report's, would change with the path."""
+    from porenet.params import SimulationConfig
+    from porenet.simulation import Simulation
+
+    cfg = SimulationConfig().with_overrides(
+        {"network.nx": 40, "network.ny": 40, "network.porosity": porosity}
+    )
+    sim = Simulation(cfg)
+    largest = 0
+    for _ in range(150):
+        sim.step()
+        largest = max(largest, sim._solver._compiled.lnz)
+    assert not sim._solver._compiled.smoothed
+    assert 3 * largest < _LaggedCholeskyCG.SMOOTHED_FROM_ENTRIES
