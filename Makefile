@@ -37,6 +37,7 @@ bench: setup
 	mpirun -n 2 $(PY) benchmarks/cell_solver.py
 	$(PY) benchmarks/network_step.py
 	$(PY) benchmarks/network_step.py --profile
+	$(PY) benchmarks/pressure_floor.py
 
 # The main job: the reproducibility report (PRESET=quick by default, PRESET=paper for the paper's set-up).
 report: setup
