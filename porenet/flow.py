@@ -350,7 +350,9 @@ class _LaggedCholeskyCG:
     Refresh by measured need, in deterministic work units (multiply-adds, not seconds, so a
     run is reproducible, calibrated against time by benchmarks/pressure_work_units.py): a
     factorisation costs F = Σ_j c_j² + 27·nnz(L) (numeric plus symbolic), a CG iteration
-    I = 5.7·nnz(L) + 1.2·(m + n). The factor is rebuilt before the next
+    I = 5.7·nnz(L) + 1.2·(m + n) (plus ``SMOOTHING_UNITS``·m on the smoothed path of large
+    networks, where the factor is applied between Gauss–Seidel sweeps, see
+    ``SMOOTHED_FROM_ENTRIES``). The factor is rebuilt before the next
     solve when that solve is predicted to cost more than the average cost per solve since the
     last refresh (the classic rule that minimises the mean cost of a refresh cycle), when a
     solve needed more than ``refresh_iterations``, or at once when CG with the lagged factor
