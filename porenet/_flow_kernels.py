@@ -543,9 +543,9 @@ def csr_residual(indptr, indices, data, diag, b, x, r):  # pragma: no cover - co
 def smoothed_precondition(
     lp, li, lx, dinv, perm, diag, indptr, indices, data, ldinv, sweeps, r, z, t, u, y
 ):  # pragma: no cover - compiled
-    """z = B r: a forward Gauss–Seidel sweep on L z = r from zero, the factor's correction
-    z += M⁻¹ (r − L z), a backward sweep. With M SPD and the backward sweep the transpose of
-    the forward one, B is symmetric positive definite (a symmetric multiplicative
+    """z = B r: ``sweeps`` forward Gauss–Seidel sweeps on L z = r from zero, the factor's
+    correction z += M⁻¹ (r − L z), as many backward sweeps. With M SPD and the backward sweeps
+    the transpose of the forward ones, B is symmetric positive definite (a symmetric multiplicative
     combination), as CG needs; it damps the high-frequency error that the lagged factor leaves
     behind where conductances changed since it was made."""
     n = r.shape[0]

@@ -458,6 +458,7 @@ class _LaggedCholeskyCG:
         self.work_i = np.empty((3, 2 * n), i8)
         # the smoothed path: off-diagonal CSR of L, 1/diag, workspace (allocated on first use)
         self.csr: tuple[np.ndarray, ...] | None = None
+        self.csr_current = False
 
     def _allocate_factor(self, n: int) -> None:
         """Buffers of a factor of size n (except its entries li, lx, sized by the analysis)."""
@@ -493,6 +494,7 @@ class _LaggedCholeskyCG:
         if changed:
             self.pores[...] = pores
             self.symbolic_valid = False
+        self.csr_current = False  # (the smoothed path's CSR of L, rebuilt once per system)
         self.m = _k.throat_system(
             self.pores,
             g,
@@ -659,7 +661,7 @@ class _LaggedCholeskyCG:
 
     def _smoothed_cg(self, atol: float, max_it: int) -> tuple[int, float, int]:
         """CG with the single-precision factor wrapped in Gauss–Seidel sweeps on the current
-        matrix (its off-diagonal CSR rebuilt from the throats, O(m))."""
+        matrix (its off-diagonal CSR rebuilt from the throats, O(m), once per system)."""
         n, m = self.n, self.m
         if self.csr is None or self.csr[1].size < 2 * m:
             e = max(m, self.e)
@@ -668,9 +670,12 @@ class _LaggedCholeskyCG:
                 np.empty(n + 1, i8), np.empty(2 * e, i8), np.empty(2 * e, f8), np.empty(n, i8),
                 np.empty(n, f8), np.empty((2, n), f8),
             )  # fmt: skip
+            self.csr_current = False
         indptr, indices, data, cursor, ldinv, tu = self.csr
-        _k.offdiagonal_csr(self.ia, self.ib, self.gi, m, indptr, indices, data, cursor)
-        np.divide(1.0, self.diag, out=ldinv)
+        if not self.csr_current:  # (a solve may call CG again on the same system)
+            _k.offdiagonal_csr(self.ia, self.ib, self.gi, m, indptr, indices, data, cursor)
+            np.divide(1.0, self.diag, out=ldinv)
+            self.csr_current = True
         r, z, pv, q = self.work_f
         its, rnorm, status = _k.smoothed_pcg(
             self.ia, self.ib, self.gi, m, self.diag, self.rhs, self.x, atol, max_it,

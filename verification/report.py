@@ -1587,14 +1587,18 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
     )
 
 
+def _place_in_range(value: float, lo: float, hi: float) -> str:
+    """'above', 'below' or 'within': where ``value`` lies against [lo, hi]."""
+    return "above" if value > hi else ("below" if value < lo else "within")
+
+
 def _range_sentence(kstats: dict, porosities) -> str:
     """Where the paper's step counts lie against the range of our realizations."""
     where: dict[str, list[str]] = {"above": [], "below": [], "within": []}
     for p in porosities:
         lo, hi = kstats[p]["steady_steps_range"]
         n = PAPER["steps"][p]
-        key = "above" if n > hi else ("below" if n < lo else "within")
-        where[key].append(f"{p:.2f} ({lo}–{hi} against {n})")
+        where[_place_in_range(n, lo, hi)].append(f"{p:.2f} ({lo}–{hi} against {n})")
     parts = [
         f"{'within the range' if key == 'within' else key + ' every one'} of our "
         f"realizations at φ = {', '.join(items)}"
@@ -1606,11 +1610,8 @@ def _range_sentence(kstats: dict, porosities) -> str:
 
 def _outside_range(value: float, lo: float, hi: float) -> str:
     """'' when ``value`` lies in [lo, hi]; else where it lies against every realization."""
-    if value > hi:
-        return "; the paper's count lies above every realization"
-    if value < lo:
-        return "; the paper's count lies below every realization"
-    return ""
+    place = _place_in_range(value, lo, hi)
+    return "" if place == "within" else f"; the paper's count lies {place} every realization"
 
 
 def _steps_discussion(kstats: dict, sens_steps: dict) -> str | None:
