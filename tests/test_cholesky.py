@@ -7,6 +7,7 @@ import pytest
 import scipy.sparse as sp
 
 from porenet.cholesky import PatternCholesky
+from porenet.errors import InputError
 
 
 def _spd(n, seed):
@@ -41,3 +42,36 @@ def test_solve_before_factor_is_an_error():
     chol = PatternCholesky(m.indptr, m.indices)
     with pytest.raises(RuntimeError, match="before a successful factor"):
         chol.solve(np.ones(20))
+
+
+def test_refactorisations_read_the_new_values_whichever_way_they_reach_petsc():
+    """The values go into PETSc's own array when it shares ours (probed), else through
+    setValuesCSR: both routes refactorise with the new values, and the caller's array is never
+    aliased (changing it after factor() changes nothing)."""
+    m = _spd(120, 4)
+    b = np.random.default_rng(5).normal(size=120)
+    shared = PatternCholesky(m.indptr, m.indices)
+    copied = PatternCholesky(m.indptr, m.indices)
+    copied._shares_values = False
+    for k in range(3):
+        data = m.data * (1.0 + k) + (m.indices == np.repeat(np.arange(120), np.diff(m.indptr)))
+        mk = sp.csr_matrix((data, m.indices, m.indptr), shape=m.shape)
+        expected = np.linalg.solve(mk.toarray(), b)
+        for chol in (shared, copied):
+            chol.factor(data)
+            data_before = data.copy()
+            data *= 3.0  # the caller reuses its buffer
+            x = chol.solve(b)
+            data[...] = data_before
+            assert np.abs(x - expected).max() <= 1e-10 * np.abs(expected).max()
+        assert np.array_equal(shared.solve(b), copied.solve(b))  # the same factor, bit for bit
+    shared.close()
+    copied.close()
+
+
+def test_factor_rejects_values_of_another_pattern():
+    m = _spd(30, 6)
+    chol = PatternCholesky(m.indptr, m.indices)
+    with pytest.raises(InputError, match=f"needs {m.nnz} values"):
+        chol.factor(np.ones(m.nnz + 1))
+    chol.close()

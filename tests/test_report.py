@@ -92,6 +92,10 @@ def test_tiny_report_end_to_end(tmp_path):
     assert 0.0 < span["busy_s"] <= span["makespan_s"] + 1.0 and span["busy_s"] <= span["run_s"]
     assert span["main"]["runs"] == 3 * 2 and 0.0 < span["main"]["busy_s"] <= span["busy_s"]
     assert f"Computing its {span['runs']} runs" in text and "min wall time" in text
+    parts = numbers["run_time_by_part"]  # main and the eight sensitivity cases
+    assert len(parts) == 9 and sum(r["runs"] for r in parts) == span["runs"]
+    assert abs(sum(r["run_s"] for r in parts) - span["run_s"]) <= 1e-6 * span["run_s"]
+    assert abs(sum(r["share"] for r in parts) - 1.0) < 1e-9 and "## Computing time" in text
     # the comparison table: one row per statement of the paper, every row with a verdict
     quantities = [c["quantity"] for c in numbers["comparison"]]
     for q in ("most frequent angle, φ = 0.57", "preferred angle, φ = 0.71", "fit a", "fit b"):
@@ -323,3 +327,29 @@ def test_steps_to_steady_carry_their_range_and_the_papers_place_in_it():
     assert f"within the range of our realizations at φ = {lo_phi:.2f}" in text
     assert f"above every one of our realizations at φ = {hi_phi:.2f}" in text
     assert "below" not in text
+
+
+def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(tmp_path):
+    from verification.report import run_time_by_part
+
+    def run(rel, wall, steps_done, **timings):
+        folder = tmp_path / rel
+        folder.mkdir(parents=True)
+        summary = {"wall_time_s": wall, "steps_per_s": steps_done / wall, "timings_s": timings}
+        (folder / "summary.json").write_text(json.dumps(summary))
+
+    run("main/phi_0.570/seed_0001", 10.0, 1000, pressure=6.0, contacts=3.0)
+    run("main/phi_0.570/seed_0002", 30.0, 2000, pressure=20.0, contacts=9.0)
+    run("sensitivity/contact_rule_slide/phi_0.710/seed_0001", 60.0, 500, pressure=5.0,
+        contacts=54.0)  # fmt: skip
+    # a resumed run: its steps are the ones of its last sitting (steps_per_s × wall time)
+    run("sensitivity/step_cap_x2/phi_0.710/seed_0001", 20.0, 400, pressure=15.0, contacts=4.0)
+    (tmp_path / "main" / "phi_0.600" / "seed_0001").mkdir(parents=True)  # unfinished: no summary
+    parts = run_time_by_part(tmp_path)
+    assert [r["part"] for r in parts] == ["contact_rule_slide", "main", "step_cap_x2"]
+    slide, main, cap = parts
+    assert main["runs"] == 2 and main["run_s"] == 40.0 and main["steps"] == 3000
+    assert main["steps_per_s"] == 75.0 and main["split_s"] == {"pressure": 26.0, "contacts": 12.0}
+    assert main["largest"] == "pressure" and slide["largest"] == "contacts"
+    assert cap["steps"] == 400 and slide["share"] == 0.5
+    assert run_time_by_part(tmp_path / "nothing") == []

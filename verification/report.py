@@ -554,6 +554,81 @@ def run_makespan(runs: Path) -> dict:
     }
 
 
+def run_time_by_part(runs: Path) -> list[dict]:
+    """Where the computing time of the finished runs under ``runs`` went: one row per part of
+    the report (``main``, each sensitivity case), largest run time first.
+
+    Each row: ``runs``; ``run_s`` (the runs' ``wall_time_s`` summed; a resumed run counts its
+    last sitting only) and its ``share`` of all parts; ``steps`` computed in those sittings
+    (``steps_per_s`` × ``wall_time_s`` of each run) and ``steps_per_s`` over the part;
+    ``split_s``, the parts of the step (``timings_s``) summed over the runs, and ``largest``,
+    the name of the largest of them."""
+    parts: dict[str, dict] = {}
+    for f in sorted(runs.rglob("summary.json")):
+        rel = f.parent.relative_to(runs).parts
+        name = rel[1] if rel[0] == "sensitivity" and len(rel) > 1 else rel[0]
+        summary = read_json(f)
+        if not isinstance(summary, dict):
+            continue
+        wall = float(summary.get("wall_time_s") or 0.0)
+        row = parts.setdefault(name, {"part": name, "runs": 0, "run_s": 0.0, "steps": 0.0})
+        row["runs"] += 1
+        row["run_s"] += wall
+        row["steps"] += float(summary.get("steps_per_s") or 0.0) * wall
+        split = row.setdefault("split_s", {})
+        for key, value in (summary.get("timings_s") or {}).items():
+            split[key] = split.get(key, 0.0) + float(value)
+    total = sum(r["run_s"] for r in parts.values())
+    for r in parts.values():
+        r["steps"] = round(r["steps"])
+        r["share"] = r["run_s"] / total if total > 0 else 0.0
+        r["steps_per_s"] = r["steps"] / r["run_s"] if r["run_s"] > 0 else None
+        split = r.get("split_s") or {}
+        r["split_s"] = split
+        r["largest"] = max(split, key=split.get) if split else None
+    return sorted(parts.values(), key=lambda r: -r["run_s"])
+
+
+def _time_section(by_part: list[dict], jobs: int) -> list[str]:
+    """The page's account of the computing time per part (:func:`run_time_by_part`)."""
+    if not by_part:
+        return []
+    total = sum(r["run_s"] for r in by_part)
+    rows = []
+    for r in by_part:
+        split = r["split_s"]
+        largest = r["largest"]
+        inside = sum(split.values())
+        largest_text = (
+            f"{largest} ({split[largest] / inside:.0%})" if largest and inside > 0 else "—"
+        )
+        rows.append(
+            [
+                r["part"],
+                r["runs"],
+                r["steps"],
+                f"{r['run_s']:.0f}",
+                f"{r['share']:.0%}",
+                f"{r['steps_per_s']:.0f}" if r["steps_per_s"] else "—",
+                largest_text,
+            ]
+        )
+    return [
+        "## Computing time",
+        "",
+        f"Run time per part of this page ({total:.0f} s summed over the runs, ≈ "
+        f"{total / max(jobs, 1) / 60:.0f} min on {jobs} parallel jobs if they were perfectly "
+        "balanced; each resumed run counts its last sitting only), the steps per second over "
+        "the part and the largest part of the step (`timings_s` of the runs' summaries):",
+        "",
+        _md_table(
+            ["part", "runs", "steps", "run time (s)", "share", "steps/s", "largest part of a step"],
+            rows,
+        ),
+        "",
+    ]
+
+
 def union_length(intervals: list[tuple[float, float]]) -> float:
     """Total length covered by the intervals [a, b] (overlaps counted once)."""
     total, reach = 0.0, -np.inf
@@ -795,6 +870,7 @@ def build_report(
     run_wall = sum(v["wall_time_s"] for v in kstats.values())
     makespan = run_makespan(runs)
     makespan["main"] = run_makespan(main_runs)
+    time_by_part = run_time_by_part(runs)
     comparison = comparison_rows(
         peaks, peak_err, interior_peaks, interior_peak_err, flatness, fit, kstats
     )
@@ -842,6 +918,7 @@ def build_report(
         "sensitivity": {str(p): rows for p, rows in sens_by_phi.items()},
         "wall_time_s": wall,
         "run_makespan": makespan,
+        "run_time_by_part": time_by_part,
         "jobs": jobs,
         "curve_provisional": bool(curve.provisional),
         "provenance": provenance(),
@@ -866,6 +943,7 @@ def build_report(
                 wall=wall,
                 run_wall=run_wall,
                 makespan=makespan,
+                time_by_part=time_by_part,
                 jobs=jobs,
                 prov=numbers["provenance"],
                 comparison=comparison,
@@ -906,6 +984,7 @@ class ReportData:
     sens_not_run: list
     history: dict
     fit_bootstrap: object = None
+    time_by_part: list = field(default_factory=list)
 
 
 def _markdown(r: ReportData) -> str:
@@ -1208,6 +1287,7 @@ def _markdown(r: ReportData) -> str:
         ),
         "",
     ]
+    lines += _time_section(r.time_by_part, r.jobs)
     lines += [
         "## Provenance",
         "",
