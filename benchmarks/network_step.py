@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/network_step.py [--sizes 40,100,200,400] [--steps 200]
     .venv/bin/python benchmarks/network_step.py --profile [--steps 500]
     .venv/bin/python benchmarks/network_step.py --make-jammed     # regenerate the jammed state
+    .venv/bin/python benchmarks/network_step.py --kernels [--steps 300]   # inside kernels vs not
 
 Default mode: the first steps from the initial lattice at each size, the stop rule (default)
 and the slide rule (the comparison, in the same process), incremental triangulation, with the
@@ -17,7 +18,9 @@ three phases, which must give the same positions bit for bit, and with the press
 ``BASELINE_FLOW`` in the free and late phases), with the split per step
 (triangulation, throats, pressure, drag, contacts, bookkeeping) and the contact step alone
 (one step's inputs replayed, so the rest of the step does not evict its data from the
-caches). Tables are printed and stored in benchmarks/results/*.json.
+caches). ``--kernels``: the same three phases (stop rule), the time inside the compiled
+kernels against the rest of the step (Python and numpy between them), per kernel. Tables are
+printed and stored in benchmarks/results/*.json.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import os
 import platform
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -303,6 +307,97 @@ def profile(steps: int) -> list[dict]:
     return rows
 
 
+@contextmanager
+def kernel_timers():
+    """Time the compiled kernels the porenet modules call: every numba dispatcher found as a
+    module attribute is replaced by a wrapper that adds the time of its outermost calls to
+    ``totals[name] = [seconds, calls]`` (yielded). The kernels must be compiled before (a kernel
+    compiled while the wrappers are in place would see a Python function as its callee)."""
+    from numba.core.registry import CPUDispatcher
+
+    totals: dict[str, list] = {}
+    inside = [False]
+
+    def timed(name, kernel):
+        def call(*args, **kwargs):
+            if inside[0]:
+                return kernel(*args, **kwargs)
+            inside[0] = True
+            t0 = time.perf_counter()
+            try:
+                return kernel(*args, **kwargs)
+            finally:
+                entry = totals.setdefault(name, [0.0, 0])
+                entry[0] += time.perf_counter() - t0
+                entry[1] += 1
+                inside[0] = False
+
+        return call
+
+    originals = []
+    wrappers: dict[int, object] = {}
+    for mod_name, mod in list(sys.modules.items()):
+        if mod is None or not (mod_name == "porenet" or mod_name.startswith("porenet.")):
+            continue
+        for attr, value in list(vars(mod).items()):
+            if isinstance(value, CPUDispatcher):
+                name = f"{value.py_func.__module__}.{value.py_func.__name__}"
+                wrapper = wrappers.setdefault(id(value), timed(name, value))
+                originals.append((mod, attr, value))
+                setattr(mod, attr, wrapper)
+    try:
+        yield totals
+    finally:
+        for mod, attr, value in originals:
+            setattr(mod, attr, value)
+
+
+def kernel_share(steps: int) -> list[dict]:
+    """How much of a 40×40 stop-rule step runs inside compiled kernels, per phase: the step
+    timed plainly, then again with :func:`kernel_timers` (the wrappers' own cost, ≈ 1 µs per
+    call, is inside the second timing)."""
+    rows = []
+    for phase in ("free", "jammed", "late"):
+        if phase == "free":
+            sim = Simulation(config(40, 0.71, "stop"))
+        else:
+            sim = jammed_simulation("stop", JAMMED if phase == "jammed" else LATE)
+        n = steps if phase == "free" else max(100, steps // 2)
+        plain = measure(sim, n)
+        with kernel_timers() as totals:
+            t0 = time.perf_counter()
+            for _ in range(n):
+                sim.step()
+            wall = time.perf_counter() - t0
+        inside = sum(v[0] for v in totals.values())
+        top = sorted(totals.items(), key=lambda kv: -kv[1][0])
+        row = {
+            "phase": phase,
+            "rule": "stop",
+            "side": 40,
+            "steps": n,
+            "ms_per_step_plain": plain["ms_per_step"],
+            "ms_per_step_timed": wall / n * 1e3,
+            "kernels_ms_per_step": inside / n * 1e3,
+            "outside_ms_per_step": (wall - inside) / n * 1e3,
+            "kernel_share": inside / wall,
+            "kernel_calls_per_step": sum(v[1] for v in totals.values()) / n,
+            "kernels": {k: {"ms_per_step": v[0] / n * 1e3, "calls_per_step": v[1] / n}
+                        for k, v in top},
+        }  # fmt: skip
+        rows.append(row)
+        print(
+            f"40x40 {phase:6s} stop: {row['ms_per_step_plain']:.3f} ms/step plain, "
+            f"{row['ms_per_step_timed']:.3f} timed, of which {row['kernels_ms_per_step']:.3f} ms "
+            f"in {row['kernel_calls_per_step']:.1f} kernel calls ({row['kernel_share']:.0%}) and "
+            f"{row['outside_ms_per_step']:.3f} ms outside",
+            flush=True,
+        )
+        for name, v in top[:8]:
+            print(f"    {name:52s} {v[0] / n * 1e3:7.3f} ms  {v[1] / n:5.1f} calls")
+    return rows
+
+
 def sizes_table(sizes: list[int], steps: int, porosity: float) -> list[dict]:
     rows = []
     for n in sizes:
@@ -340,20 +435,29 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="40×40 split, free and jammed phase")
     ap.add_argument("--make-jammed", action="store_true", help="regenerate the jammed state")
     ap.add_argument("--quick", action="store_true", help="40 and 100 only, 50 steps")
+    ap.add_argument(
+        "--kernels", action="store_true", help="40×40: time inside compiled kernels vs outside"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.make_jammed:
         make_jammed()
         return
-    if args.profile:
+    if args.kernels:
+        rows = kernel_share(args.steps or 300)
+        out = args.out or HERE / "results" / "network_step_kernels.json"
+        name = "network_step_kernels"
+    elif args.profile:
         rows = profile(args.steps or 500)
         out = args.out or HERE / "results" / "network_step_profile.json"
+        name = "network_step_profile"
     else:
         sizes = [40, 100] if args.quick else [int(s) for s in args.sizes.split(",")]
         rows = sizes_table(sizes, 50 if args.quick else (args.steps or 200), args.porosity)
         out = args.out or HERE / "results" / "network_step.json"
+        name = "network_step"
     doc = {
-        "benchmark": "network_step_profile" if args.profile else "network_step",
+        "benchmark": name,
         "rows": rows,
         "commit": git_commit(),
         "versions": versions(),
