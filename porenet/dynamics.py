@@ -252,6 +252,50 @@ def steady_state_measure(history: np.ndarray, window: int | None = None) -> floa
     return float(np.sqrt((net**2).sum(axis=1)).max())
 
 
+@njit(cache=True)
+def _accumulate(cum, dx, mean):  # pragma: no cover - compiled
+    """cum += dx − mean, elementwise (numpy's ``cum += dx - mean``, the same two roundings)."""
+    for i in range(cum.shape[0]):
+        for c in range(2):
+            cum[i, c] += dx[i, c] - mean[c]
+
+
+@njit(cache=True)
+def _largest_distance(a, b):  # pragma: no cover - compiled
+    """max_i |a_i − b_i| over rows of two (N, 2) arrays (N ≥ 1), as numpy's
+    ``np.sqrt(((a - b) ** 2).sum(axis=1)).max()`` (NaN if any distance is NaN)."""
+    best = 0.0
+    for i in range(a.shape[0]):
+        d0 = a[i, 0] - b[i, 0]
+        d1 = a[i, 1] - b[i, 1]
+        v = math.sqrt(d0 * d0 + d1 * d1)
+        if v != v:
+            return v
+        if v > best:
+            best = v
+    return best
+
+
+@njit(cache=True)
+def _row_norms(v, out):  # pragma: no cover - compiled
+    """out_i = |v_i| for the rows of an (N, 2) array (numpy's ``np.sqrt((v**2).sum(axis=1))``)."""
+    for i in range(v.shape[0]):
+        out[i] = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1])
+
+
+def mean_speed(velocities: np.ndarray) -> float:
+    """Mean grain speed ⟨|v_i|⟩ (m/s) of velocities (N, 2) in m/s; 0 for no grains.
+
+    The speeds come from a compiled pass, their mean from numpy (pairwise summation): the
+    value is bitwise ``float(np.sqrt((v**2).sum(axis=1)).mean())``, without its temporaries."""
+    v = np.ascontiguousarray(_as_vectors("velocities", velocities))
+    if v.shape[0] == 0:
+        return 0.0
+    speeds = np.empty(v.shape[0])
+    _row_norms(v, speeds)
+    return float(speeds.mean())
+
+
 class SteadyStateMonitor:
     """Running steady-state test (DESIGN §3.9), fed one step at a time.
 
@@ -303,8 +347,10 @@ class SteadyStateMonitor:
             raise InputError(
                 f"dx has {dx.shape[0]} grains, the monitor was started with {self._cum.shape[0]}"
             )
-        rel, _ = to_centre_of_mass_frame(dx)
-        self._cum += rel
+        # S += dx − ⟨dx⟩ in one compiled pass (the mean is numpy's, as in
+        # to_centre_of_mass_frame; the arithmetic is that of `S += dx - mean`)
+        mean = dx.mean(axis=0) if dx.shape[0] else np.zeros(2)
+        _accumulate(self._cum, np.ascontiguousarray(dx), mean)
         self.steps += 1
         if self.steps % self.stride == 0:
             self._snaps.append((self.steps, self._cum.copy()))
@@ -315,8 +361,8 @@ class SteadyStateMonitor:
         if self.steps - step0 < self.window:
             self.measure = math.inf
         else:
-            d = self._cum - ref
-            self.measure = float(np.sqrt((d * d).sum(axis=1)).max()) if d.shape[0] else 0.0
+            n = self._cum.shape[0]
+            self.measure = float(_largest_distance(self._cum, ref)) if n else 0.0
         return self.measure
 
     @property

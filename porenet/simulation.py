@@ -34,7 +34,7 @@ import numpy as np
 
 from porenet.contacts import NeighbourList, contact_step
 from porenet.curve import PermeabilityCurve
-from porenet.dynamics import SteadyStateMonitor, drag_step
+from porenet.dynamics import SteadyStateMonitor, drag_step, mean_speed
 from porenet.errors import InputError, LayerTornError
 from porenet.flow import ConductanceCache, FlowSolution, PressureSolver
 from porenet.lattice import regularized_random_network
@@ -217,7 +217,7 @@ class Simulation:
         diag = StepDiagnostics(
             dt=dt,
             kappa_over_kappa0=flow.kappa_macro / self.kappa0(),
-            mean_speed=float(np.sqrt((move.velocities**2).sum(axis=1)).mean()),
+            mean_speed=mean_speed(move.velocities),
             contacts=move.contacts,
             measure=float(measure),
             flips=int(flips),

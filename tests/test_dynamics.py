@@ -216,3 +216,28 @@ def test_compiled_drag_step_matches_the_numpy_reference():
         if max_disp is not None:
             assert np.sqrt((dx**2).sum(axis=1)).max() <= max_disp * (1 + 1e-12)
     np.testing.assert_array_equal(drag_step(vf, grains, v0, rate, 1.0, None)[1][-5:], v0[-5:])
+
+
+def test_monitor_kernels_reproduce_their_numpy_statements_bit_for_bit():
+    """The steady-state monitor's compiled update (S += dx − ⟨dx⟩) and measure (the largest
+    |S_i − S_i(then)|), and the mean speed, against the numpy expressions they replaced."""
+    from porenet.dynamics import _accumulate, _largest_distance, mean_speed
+
+    rng = np.random.default_rng(11)
+    for n in (1, 7, 1600):
+        cum = rng.normal(size=(n, 2)) * 1e-6
+        dx = rng.normal(size=(n, 2)) * 1e-9
+        mean = dx.mean(axis=0)
+        expected = cum + (dx - mean)
+        _accumulate(cum, dx, mean)
+        assert np.array_equal(cum, expected)
+        ref = rng.normal(size=(n, 2)) * 1e-6
+        d = cum - ref
+        assert _largest_distance(cum, ref) == float(np.sqrt((d * d).sum(axis=1)).max())
+        v = rng.normal(size=(n, 2)) * rng.lognormal(size=(n, 1))
+        assert mean_speed(v) == float(np.sqrt((v**2).sum(axis=1)).mean())
+    ref[3, 1] = np.nan
+    assert math.isnan(_largest_distance(cum, ref))  # as numpy's max: NaN propagates
+    assert mean_speed(np.zeros((0, 2))) == 0.0
+    with pytest.raises(InputError, match="velocities has shape"):
+        mean_speed(np.zeros((4, 3)))
