@@ -12,6 +12,8 @@ Kernels:
   side coefficients) in one pass over the throats, written into caller-owned buffers.
 * :func:`floating_pores` — the connectivity check: a breadth-first search from every pore
   that touches a reservoir; returns the pores that no reservoir reaches.
+* :func:`pore_graph` — the sorted symmetric pattern of the pore graph (the input of the
+  fill-reducing ordering).
 * :func:`symbolic_cholesky` / :func:`numeric_cholesky` / :func:`cholesky_solve` — a
   simplicial up-looking sparse Cholesky A = L Lᵀ of a symmetrically permuted SPD matrix
   (CSparse's ``cs_schol``/``cs_chol`` algorithm, T. Davis, *Direct Methods for Sparse Linear
@@ -199,6 +201,51 @@ def permute_upper(ia, ib, gi, m, diag, pinv, cp, ci, cx, w):  # pragma: no cover
         cx[q] = -gi[t]
         w[c] = q + 1
     return cp[n]
+
+
+@njit(cache=True)
+def pore_graph(n, ia, ib, m):  # pragma: no cover - compiled
+    """The symmetric pattern of L as CSR (indptr, indices): each row sorted, the diagonal and
+    one entry per neighbour (parallel throats merged), as scipy's COO → CSR with
+    ``sum_duplicates`` and ``sort_indices`` gives it (the input of the fill-reducing
+    ordering, which must see the same graph to return the same order)."""
+    start = np.zeros(n + 1, dtype=np.int64)
+    for j in range(n):
+        start[j + 1] = 1
+    for t in range(m):
+        start[ia[t] + 1] += 1
+        start[ib[t] + 1] += 1
+    for j in range(n):
+        start[j + 1] += start[j]
+    raw = np.empty(start[n], dtype=np.int64)
+    fill = start[:n].copy()
+    for j in range(n):
+        raw[fill[j]] = j
+        fill[j] += 1
+    for t in range(m):
+        a, b = ia[t], ib[t]
+        raw[fill[a]] = b
+        fill[a] += 1
+        raw[fill[b]] = a
+        fill[b] += 1
+    indptr = np.empty(n + 1, dtype=np.int64)
+    indptr[0] = 0
+    q = 0
+    for j in range(n):  # sort each (short) row in place, then keep the distinct entries
+        lo, hi = start[j], start[j + 1]
+        for r in range(lo + 1, hi):
+            v = raw[r]
+            k = r - 1
+            while k >= lo and raw[k] > v:
+                raw[k + 1] = raw[k]
+                k -= 1
+            raw[k + 1] = v
+        for r in range(lo, hi):
+            if r == lo or raw[r] != raw[r - 1]:
+                raw[q] = raw[r]
+                q += 1
+        indptr[j + 1] = q
+    return indptr, raw[:q].copy()
 
 
 @njit(cache=True)

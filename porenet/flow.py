@@ -215,25 +215,22 @@ def pore_mass_balance(throats: ThroatsLike, flow: FlowSolution, n_pores: int) ->
 
 
 def _validate_pores(pores: np.ndarray, n_pores: int) -> None:
-    """InputError unless ``pores`` is an (E, 2) integer array of pore indices or markers."""
-    require(
-        pores.ndim == 2 and pores.shape[1] == 2 and pores.shape[0] >= 1,
-        f"throats.pores must have shape (E, 2) with E >= 1, got {pores.shape}",
-    )
-    require(
-        np.issubdtype(pores.dtype, np.integer),
-        f"throats.pores must hold integers, got dtype {pores.dtype}",
-    )
-    require(
-        isinstance(n_pores, int | np.integer) and n_pores >= 1,
-        f"n_pores = {n_pores!r} is out of range: allowed integers >= 1",
-    )
+    """InputError unless ``pores`` is an (E, 2) integer array of pore indices or markers.
+
+    (Called whenever the topology changed, i.e. nearly every step: the messages are built only
+    on failure; formatting a dtype costs more than the checks.)"""
+    if not (pores.ndim == 2 and pores.shape[1] == 2 and pores.shape[0] >= 1):
+        raise InputError(f"throats.pores must have shape (E, 2) with E >= 1, got {pores.shape}")
+    if not np.issubdtype(pores.dtype, np.integer):
+        raise InputError(f"throats.pores must hold integers, got dtype {pores.dtype}")
+    if not (isinstance(n_pores, int | np.integer) and n_pores >= 1):
+        raise InputError(f"n_pores = {n_pores!r} is out of range: allowed integers >= 1")
     lo, hi = int(pores.min()), int(pores.max())
-    require(
-        lo >= OUTLET and hi < n_pores,
-        f"throats.pores values span [{lo}, {hi}]: allowed pore indices [0, {n_pores - 1}] "
-        f"or the reservoir markers INLET = {INLET}, OUTLET = {OUTLET}",
-    )
+    if not (lo >= OUTLET and hi < n_pores):
+        raise InputError(
+            f"throats.pores values span [{lo}, {hi}]: allowed pore indices [0, {n_pores - 1}] "
+            f"or the reservoir markers INLET = {INLET}, OUTLET = {OUTLET}"
+        )
 
 
 class _Structure:
@@ -416,6 +413,7 @@ class _LaggedCholeskyCG:
         self.m = 0
         # factor (of the matrix of the last refresh; its size nf may differ from n)
         self.perm: np.ndarray | None = None
+        self.ordering: FillReducingOrdering | None = None  # made at the first ordering
         self.ordering_lnz = 0
         self.ordering_cost = 0.0  # factor_cost at the ordering's own topology
         self.ordering_excess = 0.0  # work spent since beyond ordering_cost (see _order)
@@ -593,7 +591,9 @@ class _LaggedCholeskyCG:
     def _order(self) -> tuple[int, float]:
         """A new fill-reducing ordering, the matrix permuted to it and its symbolic analysis;
         returns (entries of the factor, flops of a factorisation)."""
-        self.perm = _fill_reducing_ordering(self.n, self.ia[: self.m], self.ib[: self.m])
+        if self.ordering is None:
+            self.ordering = FillReducingOrdering()
+        self.perm = self.ordering(self.n, self.ia[: self.m], self.ib[: self.m])
         self.orderings += 1
         self.pinv[self.perm] = np.arange(self.n)
         self._permute()
@@ -751,40 +751,59 @@ def fill_reducing_ordering_name(PETSc: Any = None) -> str:
         probe.destroy()
 
 
-def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+class FillReducingOrdering:
     """A fill-reducing elimination order of the pore graph: approximate minimum degree
     (PETSc's ``amd``, from SuiteSparse) where PETSc has it, else PETSc's quotient minimum
     degree; scipy's reverse Cuthill–McKee if petsc4py is missing. On these planar graphs
     (3 120 pores, 40×40 grains) AMD gives 36.6 k factor entries and Σc² = 1.07 M against
     40.2 k and 1.39 M for QMD, 47.6 k and 1.92 M for nested dissection, 133 k and 6.2 M for
-    reverse Cuthill–McKee (docs/flow.md)."""
-    graph = sp.coo_matrix(
-        (np.ones(2 * ia.size + n), (np.r_[ia, ib, np.arange(n)], np.r_[ib, ia, np.arange(n)])),
-        shape=(n, n),
-    ).tocsr()
-    graph.sum_duplicates()
-    graph.sort_indices()
-    try:
-        PETSc = import_petsc()
-    except InputError:
-        from scipy.sparse.csgraph import reverse_cuthill_mckee
+    reverse Cuthill–McKee (docs/flow.md).
 
-        return np.asarray(reverse_cuthill_mckee(graph, symmetric_mode=True), dtype=np.int64)
-    it = PETSc.IntType
-    mat = PETSc.Mat().createAIJWithArrays(
-        (n, n),
-        (graph.indptr.astype(it), graph.indices.astype(it), graph.data.astype(PETSc.ScalarType)),
-        comm=PETSc.COMM_SELF,
-    )
-    mat.assemble()
-    try:
-        rperm, cperm = mat.getOrdering(fill_reducing_ordering_name(PETSc))
-        perm = np.array(rperm.getIndices(), dtype=np.int64)
-        rperm.destroy()
-        cperm.destroy()
-    finally:
-        mat.destroy()
-    return perm
+    PETSc and the ordering's name are looked up once, when the object is made (a pressure
+    solver keeps one): a failed optional import and the name's probe cost ≈ 0.5 ms, a third of
+    an ordering, and the solver orders every ≈ 12 steps. The graph is built by a compiled pass
+    (:func:`porenet._flow_kernels.pore_graph`, the same sorted pattern as scipy's COO → CSR)."""
+
+    def __init__(self) -> None:
+        try:
+            self._petsc = import_petsc()
+        except InputError:
+            self._petsc = None
+        self.name = (
+            "rcm (scipy)" if self._petsc is None else fill_reducing_ordering_name(self._petsc)
+        )
+
+    def __call__(self, n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+        """The order (int64, a permutation of the n pores) for the internal throats (ia, ib)."""
+        a = np.ascontiguousarray(ia, dtype=np.int64)
+        b = np.ascontiguousarray(ib, dtype=np.int64)
+        indptr, indices = _k.pore_graph(int(n), a, b, a.size)
+        PETSc = self._petsc
+        if PETSc is None:
+            from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+            graph = sp.csr_matrix((np.ones(indices.size), indices, indptr), shape=(n, n))
+            return np.asarray(reverse_cuthill_mckee(graph, symmetric_mode=True), dtype=np.int64)
+        it = PETSc.IntType
+        mat = PETSc.Mat().createAIJWithArrays(
+            (n, n),
+            (indptr.astype(it), indices.astype(it), np.ones(indices.size, PETSc.ScalarType)),
+            comm=PETSc.COMM_SELF,
+        )
+        mat.assemble()
+        try:
+            rperm, cperm = mat.getOrdering(self.name)
+            perm = np.array(rperm.getIndices(), dtype=np.int64)
+            rperm.destroy()
+            cperm.destroy()
+        finally:
+            mat.destroy()
+        return perm
+
+
+def _fill_reducing_ordering(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    """:class:`FillReducingOrdering` once (PETSc and the ordering's name looked up afresh)."""
+    return FillReducingOrdering()(n, ia, ib)
 
 
 # --------------------------------------------------------------------------------------------
@@ -895,9 +914,11 @@ class PressureSolver:
         pores = np.asarray(throats.pores)
         g = np.asarray(conductance, dtype=float)
         dp = float(p_in) - float(p_out)
-        require(dp > 0.0, f"p_in - p_out = {dp!r} Pa is out of range: allowed (0, inf)")
+        if not dp > 0.0:
+            raise InputError(f"p_in - p_out = {dp!r} Pa is out of range: allowed (0, inf)")
         for name, v in (("lx", lx), ("ly", ly), ("d", d), ("mu", mu)):
-            require(float(v) > 0.0, f"{name} = {v!r} is out of range: allowed (0, inf)")
+            if not float(v) > 0.0:  # (messages built on failure only: this runs every step)
+                raise InputError(f"{name} = {v!r} is out of range: allowed (0, inf)")
         if self.backend == "petsc" and self.pc == "cholesky":
             return self._solve_compiled(throats, pores, g, n_pores, p_in, p_out, lx, ly, d, mu)
         topology_changed = self._structure is None or not self._structure.same(pores, n_pores)
@@ -972,7 +993,8 @@ class PressureSolver:
             _validate_pores(pores, n_pores)
         if pores.dtype != np.int64 or not pores.flags.c_contiguous:
             pores = np.ascontiguousarray(pores, dtype=np.int64)
-        require(g.shape == (cs.e,), f"conductance has shape {g.shape}, expected ({cs.e},)")
+        if g.shape != (cs.e,):
+            raise InputError(f"conductance has shape {g.shape}, expected ({cs.e},)")
         gmax = float(g.max())
         if not (g.min() > 0.0 and np.isfinite(gmax)):
             i = int(np.flatnonzero(~(np.isfinite(g) & (g > 0.0)))[0])

@@ -257,6 +257,63 @@ def test_pcg_with_a_factor_of_another_size(n_system):
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pore_graph_is_scipys_sorted_pattern_and_gives_the_same_ordering(seed):
+    """The compiled pore graph equals scipy's COO → CSR (duplicates summed, indices sorted),
+    parallel throats and isolated pores included, so the fill-reducing ordering sees the graph
+    it saw before and returns the same order."""
+    from porenet.cholesky import import_petsc
+    from porenet.flow import FillReducingOrdering, fill_reducing_ordering_name
+
+    rng = np.random.default_rng(seed)
+    n = 300
+    ia = rng.integers(0, n - 5, 900)  # the last pores isolated
+    ib = (ia + rng.integers(1, 6, ia.size)) % (n - 5)
+    ia, ib = np.r_[ia, ia[:40]], np.r_[ib, ib[:40]]  # parallel throats
+    keep = ia != ib
+    ia, ib = ia[keep], ib[keep]
+    indptr, indices = k.pore_graph(n, ia, ib, ia.size)
+    ref = sp.coo_matrix(
+        (np.ones(2 * ia.size + n), (np.r_[ia, ib, np.arange(n)], np.r_[ib, ia, np.arange(n)])),
+        shape=(n, n),
+    ).tocsr()
+    ref.sum_duplicates()
+    ref.sort_indices()
+    assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
+    PETSc = import_petsc()
+    it = PETSc.IntType
+    mat = PETSc.Mat().createAIJWithArrays(
+        (n, n), (ref.indptr.astype(it), ref.indices.astype(it), ref.data), comm=PETSc.COMM_SELF
+    )
+    mat.assemble()
+    rperm, _ = mat.getOrdering(fill_reducing_ordering_name(PETSc))
+    expected = np.array(rperm.getIndices(), dtype=np.int64)
+    mat.destroy()
+    ordering = FillReducingOrdering()
+    assert np.array_equal(ordering(n, ia, ib), expected)
+    assert np.array_equal(np.sort(expected), np.arange(n))
+
+
+def test_ordering_without_petsc_is_scipys_reverse_cuthill_mckee(monkeypatch):
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    import porenet.flow as flow
+    from porenet.errors import InputError
+
+    def no_petsc():
+        raise InputError("no petsc4py here")
+
+    monkeypatch.setattr(flow, "import_petsc", no_petsc)
+    n = 40
+    ia = np.arange(n - 1)
+    ib = ia + 1
+    ordering = flow.FillReducingOrdering()
+    assert ordering.name == "rcm (scipy)"
+    graph = sp.csr_matrix(sp.eye(n) + sp.diags([1, 1], [-1, 1], shape=(n, n)))
+    expected = reverse_cuthill_mckee(graph, symmetric_mode=True)
+    assert np.array_equal(ordering(n, ia, ib), expected)
+
+
 def test_offdiagonal_csr_matches_scipy():
     n = 31
     pores, g = random_network(n, 40, 8)
