@@ -198,6 +198,34 @@ def _canonical_rotation(
     return tris, shifts, tri_edges
 
 
+@njit(cache=True)
+def _rotate_changed(tris, shifts, tri_edges, tt, x, lx):  # pragma: no cover - compiled
+    """For the triangles ``tt``, in place: the minimum-image shifts (:func:`_min_image_shifts`)
+    and the canonical rotation (:func:`_canonical_rotation`, the first smallest key)."""
+    s = np.empty(3, dtype=np.int64)
+    v = np.empty(3, dtype=np.int64)
+    e = np.empty(3, dtype=np.int64)
+    for t in tt:
+        for k in range(3):
+            v[k] = tris[t, k]
+            e[k] = tri_edges[t, k]
+        s[0] = 0
+        for k in range(1, 3):
+            s[k] = np.int64(np.rint((x[v[0]] - x[v[k]]) / lx))
+        r = 0
+        best = v[0] * 64 + (s[0] + 32)
+        for k in range(1, 3):
+            key = v[k] * 64 + (s[k] + 32)
+            if key < best:
+                best, r = key, k
+        s0 = s[r]
+        for k in range(3):
+            j = (r + k) % 3
+            tris[t, k] = v[j]
+            shifts[t, k] = s[j] - s0
+            tri_edges[t, k] = e[j]
+
+
 def _build_topology(
     tris: np.ndarray, shifts: np.ndarray, n: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -378,6 +406,43 @@ def _make_inc(
     )
 
 
+@njit(cache=True)
+def _patch_flip_columns(qidx, off, quad, te, x, syn_x, msrc, hull, e_old, lx):  # pragma: no cover
+    """The flips-only update of :func:`_patch_inc` on copies ``qidx``/``off``, in place: the
+    quads of the edges ``te`` (:func:`_edge_cols`), the first test of each hull edge among them
+    (its k), and the x offsets of those columns (:func:`_offsets`, the same arithmetic).
+    Returns the changed columns: ``te``, then the hull columns."""
+    n = x.shape[0]
+    ns = syn_x.shape[0]
+    nh = 0
+    for e in te:
+        if quad[e, 3] < 0:
+            nh += 1
+    cols = np.empty(te.shape[0] + nh, dtype=np.int64)
+    q = te.shape[0]
+    for r in range(te.shape[0]):
+        e = te[r]
+        cols[r] = e
+        if quad[e, 3] < 0:
+            for k in range(4):
+                qidx[k, e] = n + k
+            c = e_old + np.searchsorted(hull, e)
+            qidx[3, c] = quad[e, 2]  # k of the hull edge's first test
+            cols[q] = c
+            q += 1
+        else:
+            for k in range(4):
+                qidx[k, e] = quad[e, k]
+    for c in cols:
+        i0 = qidx[0, c]
+        x0 = x[i0] if i0 < n else (syn_x[i0 - n] if i0 < n + ns else x[msrc[i0 - n - ns]])
+        for k in range(3):
+            i = qidx[k + 1, c]
+            xk = x[i] if i < n else (syn_x[i - n] if i < n + ns else x[msrc[i - n - ns]])
+            off[k, c] = lx * np.rint((x0 - xk) / lx)
+    return cols
+
+
 def _patch_inc(
     inc: _IncState,
     quad: np.ndarray,
@@ -397,13 +462,11 @@ def _patch_inc(
     e_old, e_new = inc.n_edges, quad.shape[0]
     if chains is None and e_new == e_old:  # flips only: patch copies in place (common case)
         qidx, off = inc.qidx.copy(), inc.off.copy()
-        ext_x = np.concatenate([x, inc.syn_x, x[inc.msrc]])
-        th = te[quad[te, 3] < 0]
-        cols_h = e_old + np.searchsorted(hull, th)
-        qidx[:, te] = _edge_cols(n, quad[te])
-        qidx[3, cols_h] = quad[th, 2]  # k of the hull edge's first test
-        cols = np.concatenate([te, cols_h])
-        off[:, cols] = _offsets(ext_x, qidx[:, cols], lx)
+        cols = _patch_flip_columns(
+            qidx, off, quad, np.ascontiguousarray(te, dtype=np.int64),
+            np.ascontiguousarray(x, dtype=np.float64), inc.syn_x, inc.msrc,
+            np.ascontiguousarray(hull, dtype=np.int64), e_old, float(lx),
+        )  # fmt: skip
         return replace(inc, qidx=qidx, off=off, ref_x=x.copy()), cols
     qe = inc.qidx[:, :e_old]
     oe = inc.off[:, :e_old]
@@ -452,11 +515,15 @@ def _patch_inc(
 def _certify_cols(px: np.ndarray, y: np.ndarray, inc: _IncState, cols: np.ndarray) -> bool:
     """All the quads ``cols`` positive and passing the in-circle test (the chain neighbours of
     the boundary tests may lie on either side: their orientation is not a condition)."""
-    det, o0, o1 = _quad_tests(px, y, replace(inc, qidx=inc.qidx[:, cols], off=inc.off[:, cols]))
-    o1 = o1[cols < inc.n_edges + inc.n_hull]
     return bool(
-        o0.min() > 0.0 and (o1.size == 0 or o1.min() > 0.0) and det.min() >= -INCIRCLE_RTOL * inc.s4
-    )
+        _columns_pass(
+            np.ascontiguousarray(px, dtype=np.float64),
+            np.ascontiguousarray(y, dtype=np.float64),
+            inc.syn_x, inc.syn_y, inc.msrc, inc.m2l, inc.qidx, inc.off,
+            np.ascontiguousarray(cols, dtype=np.int64), inc.n_edges + inc.n_hull,
+            -INCIRCLE_RTOL * inc.s4,
+        )
+    )  # fmt: skip
 
 
 def _with_inc(
@@ -734,38 +801,59 @@ def _quad_tests(
 
 
 @njit(cache=True)
+def _quad_column(px, y, syn_x, syn_y, msrc, m2l, qidx, off, t, ve, vy):  # pragma: no cover
+    """(in-circle determinant, orientation of (0, 1, 2), of (1, 0, 3)) of the quad in column t
+    (``ve``/``vy``: 4-element workspace)."""
+    n = px.shape[0]
+    ns = syn_x.shape[0]
+    for k in range(4):
+        i = qidx[k, t]
+        if i < n:
+            ve[k] = px[i]
+            vy[k] = y[i]
+        elif i < n + ns:
+            ve[k] = syn_x[i - n]
+            vy[k] = syn_y[i - n]
+        else:
+            j = i - n - ns
+            ve[k] = px[msrc[j]]
+            vy[k] = m2l[j] - y[msrc[j]]
+    bx = ve[1] - ve[0] + off[0, t]
+    cx = ve[2] - ve[0] + off[1, t]
+    dx = ve[3] - ve[0] + off[2, t]
+    by = vy[1] - vy[0]
+    cy = vy[2] - vy[0]
+    dy = vy[3] - vy[0]
+    a0 = bx * cy - by * cx
+    a1 = dx * by - dy * bx
+    e2 = cx * dy - cy * dx
+    det = (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * a1 + (dx * dx + dy * dy) * a0
+    return det, a0, a1
+
+
+@njit(cache=True)
 def _quad_kernel(px, y, syn_x, syn_y, msrc, m2l, qidx, off, det, o0, o1):  # pragma: no cover
     """:func:`_quad_tests_reference` in one loop. Vertex ids index the extended vertex list
     [grains, synthetic vertices, mirror images of hull grains across their line]."""
-    n = px.shape[0]
-    ns = syn_x.shape[0]
     ve = np.empty(4)
     vy = np.empty(4)
     for t in range(qidx.shape[1]):
-        for k in range(4):
-            i = qidx[k, t]
-            if i < n:
-                ve[k] = px[i]
-                vy[k] = y[i]
-            elif i < n + ns:
-                ve[k] = syn_x[i - n]
-                vy[k] = syn_y[i - n]
-            else:
-                j = i - n - ns
-                ve[k] = px[msrc[j]]
-                vy[k] = m2l[j] - y[msrc[j]]
-        bx = ve[1] - ve[0] + off[0, t]
-        cx = ve[2] - ve[0] + off[1, t]
-        dx = ve[3] - ve[0] + off[2, t]
-        by = vy[1] - vy[0]
-        cy = vy[2] - vy[0]
-        dy = vy[3] - vy[0]
-        a0 = bx * cy - by * cx
-        a1 = dx * by - dy * bx
-        e2 = cx * dy - cy * dx
-        det[t] = (bx * bx + by * by) * e2 + (cx * cx + cy * cy) * a1 + (dx * dx + dy * dy) * a0
-        o0[t] = a0
-        o1[t] = a1
+        det[t], o0[t], o1[t] = _quad_column(px, y, syn_x, syn_y, msrc, m2l, qidx, off, t, ve, vy)
+
+
+@njit(cache=True)
+def _columns_pass(
+    px, y, syn_x, syn_y, msrc, m2l, qidx, off, cols, o1_below, tol
+):  # pragma: no cover
+    """Whether every quad of the columns ``cols`` is positive (o1 only for columns below
+    ``o1_below``) and passes the in-circle test (det ≥ ``tol``): :func:`_certify_cols`."""
+    ve = np.empty(4)
+    vy = np.empty(4)
+    for c in cols:
+        det, a0, a1 = _quad_column(px, y, syn_x, syn_y, msrc, m2l, qidx, off, c, ve, vy)
+        if not (a0 > 0.0 and det >= tol) or (c < o1_below and not a1 > 0.0):
+            return False
+    return True
 
 
 def _quad_tests_reference(
@@ -1500,10 +1588,7 @@ def _finish(
         edge_shift = _edge_shift_from(x, lx, fl.edges)
     else:
         shifts = _resized(tri.shifts, tris.shape[0])
-        sub_t, sub_s, sub_e = _canonical_rotation(
-            tris[tt], _min_image_shifts(x, lx, tris[tt]), tri_edges[tt]
-        )
-        tris[tt], shifts[tt], tri_edges[tt] = sub_t, sub_s, sub_e
+        _rotate_changed(tris, shifts, tri_edges, tt, np.ascontiguousarray(x), float(lx))
         edge_shift = _resized(tri.edge_shift, fl.edges.shape[0])
         edge_shift[te] = _edge_shift_from(x, lx, fl.edges[te])
     return _with_inc(

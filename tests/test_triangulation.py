@@ -546,6 +546,71 @@ def test_quad_kernel_equals_the_numpy_reference(case):
             np.testing.assert_array_equal(a, b)
 
 
+def test_flip_patch_kernels_equal_their_numpy_statements():
+    """The compiled pieces of the flips-only repair finish against the numpy they replaced,
+    bit for bit: the incidence patch of changed edges (hull edges among them), the
+    certification of chosen columns, and the shifts and canonical rotation of changed pores."""
+    from porenet.triangulation import (
+        INCIRCLE_RTOL,
+        _canonical_rotation,
+        _columns_pass,
+        _edge_cols,
+        _min_image_shifts,
+        _offsets,
+        _patch_flip_columns,
+        _quad_tests_reference,
+        _rotate_changed,
+    )
+
+    pos, lx, ly = rrn(12, 12, seed=5)
+    tri = triangulate(pos, lx, ly, 0.0)
+    tri, _ = repair(tri, pos)
+    inc = tri._inc
+    rng = np.random.default_rng(3)
+    x = pos[:, 0] + rng.normal(0.0, 0.01 * D, pos.shape[0])
+    n, quad, hull = x.shape[0], tri.edge_quad, tri.hull
+    te = np.unique(np.r_[rng.choice(quad.shape[0], 30, replace=False), hull[:5]])
+    # the numpy statement (the flips-only branch of _patch_inc before it was compiled)
+    qidx, off = inc.qidx.copy(), inc.off.copy()
+    th = te[quad[te, 3] < 0]
+    cols_h = inc.n_edges + np.searchsorted(hull, th)
+    qidx[:, te] = _edge_cols(n, quad[te])
+    qidx[3, cols_h] = quad[th, 2]
+    cols = np.concatenate([te, cols_h])
+    off[:, cols] = _offsets(np.concatenate([x, inc.syn_x, x[inc.msrc]]), qidx[:, cols], lx)
+    q2, o2 = inc.qidx.copy(), inc.off.copy()
+    got = _patch_flip_columns(q2, o2, quad, te, x, inc.syn_x, inc.msrc, hull, inc.n_edges, lx)
+    assert th.size >= 5 and np.array_equal(got, cols)
+    assert np.array_equal(q2, qidx) and np.array_equal(o2, off)
+    # certification of those columns, at positions where some fail and where all pass
+    tol = -INCIRCLE_RTOL * inc.s4
+    below = inc.n_edges + inc.n_hull
+    outcomes = []
+    for p in (pos, pos + rng.normal(0.0, 0.08 * D, pos.shape)):
+        px, y = p[:, 0] + 0.0, p[:, 1]
+        det, o0, o1 = _quad_tests_reference(px, y, inc)
+        c = cols
+        expected = bool(o0[c].min() > 0.0 and o1[c[c < below]].min() > 0.0 and det[c].min() >= tol)
+        found = _columns_pass(
+            px, y, inc.syn_x, inc.syn_y, inc.msrc, inc.m2l, inc.qidx, inc.off, c, below, tol
+        )
+        assert found == expected
+        outcomes.append(found)
+    assert outcomes == [True, False]  # all pass at the triangulation's own positions
+    # shifts and rotation of some pores
+    tt = rng.choice(tri.triangles.shape[0], 25, replace=False).astype(np.int64)
+    tris, shifts, edges = tri.triangles.copy(), tri.shifts.copy(), tri.tri_edges.copy()
+    ref_t, ref_s, ref_e = _canonical_rotation(
+        tris[tt][:, [1, 2, 0]], _min_image_shifts(x, lx, tris[tt][:, [1, 2, 0]]),
+        edges[tt][:, [1, 2, 0]],
+    )  # fmt: skip
+    tris[tt], edges[tt] = tris[tt][:, [1, 2, 0]], edges[tt][:, [1, 2, 0]]  # start rotated
+    _rotate_changed(tris, shifts, edges, tt, x, lx)
+    assert np.array_equal(tris[tt], ref_t) and np.array_equal(shifts[tt], ref_s)
+    assert np.array_equal(edges[tt], ref_e)
+    assert np.array_equal(np.delete(tris, tt, 0), np.delete(tri.triangles, tt, 0))
+
+
 def test_a_non_manifold_qhull_result_is_a_clear_solver_error():
     """Qhull can return an edge bounding three triangles for extremely elongated boxes
     (4 × 88066 grains, found by the random --set test; such grids are now refused up front);
