@@ -800,7 +800,7 @@ def _quad_tests(
     return det, o0, o1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # (a call per column cost 3× the whole test pass)
 def _quad_column(px, y, syn_x, syn_y, msrc, m2l, qidx, off, t, ve, vy):  # pragma: no cover
     """(in-circle determinant, orientation of (0, 1, 2), of (1, 0, 3)) of the quad in column t
     (``ve``/``vy``: 4-element workspace)."""
