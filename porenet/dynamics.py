@@ -219,13 +219,38 @@ def adaptive_time_step(
         dt *= 1.0 - 4.0 * np.finfo(float).eps
 
 
+@njit(cache=True)
+def _column_means(a):  # pragma: no cover - compiled
+    """Means of the two columns of an (N, 2) array, N ≥ 1, summed row by row: numpy's
+    ``a.mean(axis=0)`` bit for bit (its reduction over the outer axis is sequential too)."""
+    s0 = 0.0
+    s1 = 0.0
+    for i in range(a.shape[0]):
+        s0 += a[i, 0]
+        s1 += a[i, 1]
+    out = np.empty(2)
+    out[0] = s0 / a.shape[0]
+    out[1] = s1 / a.shape[0]
+    return out
+
+
+def mean_displacement(dx: np.ndarray) -> np.ndarray:
+    """The centre-of-mass displacement ⟨dx⟩ (2,) of equal-mass grains, m (zeros for none).
+
+    Compiled; equal bit for bit to ``dx.mean(axis=0)``, at a tenth of its cost (numpy reduces
+    an (N, 2) array over its outer axis slowly: ≈ 25 µs for 1600 grains, run three times a
+    step)."""
+    a = np.ascontiguousarray(_as_vectors("dx", dx))
+    return _column_means(a) if a.shape[0] else np.zeros(2)
+
+
 def to_centre_of_mass_frame(dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Displacements (m) relative to the centre of mass (equal masses): ``(dx − mean, mean)``.
 
     ``dx`` must be unwrapped displacements (not differences of x-wrapped positions).
     """
     dx = _as_vectors("dx", dx)
-    mean = dx.mean(axis=0) if dx.shape[0] else np.zeros(2)
+    mean = mean_displacement(dx)
     return dx - mean, mean
 
 
@@ -347,10 +372,9 @@ class SteadyStateMonitor:
             raise InputError(
                 f"dx has {dx.shape[0]} grains, the monitor was started with {self._cum.shape[0]}"
             )
-        # S += dx − ⟨dx⟩ in one compiled pass (the mean is numpy's, as in
-        # to_centre_of_mass_frame; the arithmetic is that of `S += dx - mean`)
-        mean = dx.mean(axis=0) if dx.shape[0] else np.zeros(2)
-        _accumulate(self._cum, np.ascontiguousarray(dx), mean)
+        # S += dx − ⟨dx⟩ in one compiled pass (the arithmetic of `S += dx - mean`)
+        dx = np.ascontiguousarray(dx)
+        _accumulate(self._cum, dx, mean_displacement(dx))
         self.steps += 1
         if self.steps % self.stride == 0:
             self._snaps.append((self.steps, self._cum.copy()))

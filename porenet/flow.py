@@ -483,12 +483,16 @@ class _LaggedCholeskyCG:
         self.symbolic_valid = False
 
     # -------------------------------------------------------------------- per step
-    def load(self, pores: np.ndarray, g: np.ndarray, scale: float) -> bool:
-        """Rebuild the system for this step; returns whether the topology changed.
+    def load(
+        self, pores: np.ndarray, g: np.ndarray, scale: float, changed: bool | None = None
+    ) -> bool:
+        """Rebuild the system for this step; returns whether the topology changed (``changed``:
+        the caller's comparison of ``pores`` with the last ones, if it made one).
 
         The connectivity check (every group of pores reaches a reservoir) runs only when the
         topology changed: an O(E) union–find over the internal throats."""
-        changed = not np.array_equal(pores, self.pores)
+        if changed is None:
+            changed = not np.array_equal(pores, self.pores)
         if changed:
             self.pores[...] = pores
             self.symbolic_valid = False
@@ -982,6 +986,7 @@ class PressureSolver:
         mu: float,
     ) -> FlowSolution:
         cs = self._compiled
+        changed = None  # (unknown: load compares)
         if cs is None or pores.ndim != 2:
             _validate_pores(pores, n_pores)
             cs = self._compiled = _LaggedCholeskyCG(int(n_pores), int(pores.shape[0]))
@@ -989,8 +994,10 @@ class PressureSolver:
         elif cs.n != n_pores or cs.e != pores.shape[0]:
             _validate_pores(pores, n_pores)
             cs.resize(int(n_pores), int(pores.shape[0]))
-        elif not np.array_equal(pores, cs.pores):
-            _validate_pores(pores, n_pores)
+        else:
+            changed = not np.array_equal(pores, cs.pores)  # (compared once, used twice)
+            if changed:
+                _validate_pores(pores, n_pores)
         if pores.dtype != np.int64 or not pores.flags.c_contiguous:
             pores = np.ascontiguousarray(pores, dtype=np.int64)
         if g.shape != (cs.e,):
@@ -1000,7 +1007,7 @@ class PressureSolver:
             i = int(np.flatnonzero(~(np.isfinite(g) & (g > 0.0)))[0])
             raise InputError(f"throat {i} has conductance {g[i]!r} m^3/(Pa s): allowed (0, inf)")
         scale = 1.0 / gmax  # O(1) entries, see solve()
-        if cs.load(pores, g, scale):
+        if cs.load(pores, g, scale, changed):
             self.stats["topology_builds"] += 1
         pi, po = float(p_in), float(p_out)
         _k.scale_rhs(cs.c_in, cs.c_out, pi, po, cs.rhs)

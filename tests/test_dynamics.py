@@ -241,3 +241,16 @@ def test_monitor_kernels_reproduce_their_numpy_statements_bit_for_bit():
     assert mean_speed(np.zeros((0, 2))) == 0.0
     with pytest.raises(InputError, match="velocities has shape"):
         mean_speed(np.zeros((4, 3)))
+
+
+def test_mean_displacement_is_numpys_column_mean_bit_for_bit():
+    from porenet.dynamics import mean_displacement
+
+    rng = np.random.default_rng(12)
+    for _ in range(200):
+        n = int(rng.integers(1, 3000))
+        dx = rng.normal(size=(n, 2)) * rng.lognormal(0.0, 5.0, size=(n, 1))  # cancellations
+        assert np.array_equal(mean_displacement(dx), dx.mean(axis=0))
+    assert np.array_equal(mean_displacement(np.zeros((0, 2))), np.zeros(2))
+    with pytest.raises(InputError, match="dx has shape"):
+        mean_displacement(np.zeros(5))

@@ -38,6 +38,7 @@ import numpy as np
 from numba import njit
 
 from porenet.contacts.stop import cell_grid, sort_order
+from porenet.dynamics import mean_displacement
 from porenet.errors import InputError
 
 __all__ = ["LineMove", "move_lines", "push_from_line", "push_from_line_reference"]
@@ -199,7 +200,7 @@ def move_lines(
     p = np.asarray(positions, dtype=np.float64)
     a = np.asarray(actual_dx, dtype=np.float64)
     d = float(diameter)
-    mean = a.mean(axis=0) if a.shape[0] else np.zeros(2)
+    mean = mean_displacement(a)
     # work in the frame where the pushing line is the top one (mirror y for the outlet)
     sign = 1.0 if mean[1] <= 0.0 else -1.0
     yhi = y_bounds[1] - 0.5 * d
