@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import pytest
@@ -443,3 +444,22 @@ def test_jammed_route_goes_to_the_interior_point_method_with_the_same_answer(mon
         np.testing.assert_allclose(res.dx, cold.dx, rtol=0, atol=1e-6 * D)
     nl.reset()
     assert not nl.route("x").ipm_first
+
+
+def test_stop_rule_input_check_finds_the_reach_and_refuses_non_finite_values():
+    """The compiled check of the stop rule's inputs: the largest step as numpy's einsum gives
+    it, and a clear error for a NaN or infinite position or displacement."""
+    from porenet.contacts.stop import _check
+
+    rng = np.random.default_rng(8)
+    p = rng.uniform(0.0, 1.0, (300, 2))
+    u = rng.normal(size=(300, 2)) * 1e-3
+    _, _, reach = _check(p, u, 0.01, 1.0)
+    assert reach == math.sqrt(float(np.einsum("ij,ij->i", u, u).max()))
+    for bad_p, bad_u in ((np.nan, 0.0), (np.inf, 0.0), (0.0, np.nan), (0.0, np.inf)):
+        p2, u2 = p.copy(), u.copy()
+        p2[17, 1] += bad_p
+        u2[42, 0] += bad_u
+        with pytest.raises(InputError, match="must be finite"):
+            _check(p2, u2, 0.01, 1.0)
+    assert _check(np.zeros((0, 2)), np.zeros((0, 2)), 0.01, 1.0)[2] == 0.0

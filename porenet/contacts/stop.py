@@ -69,13 +69,27 @@ def sort_order(order, key, tie):
     return order
 
 
+@njit(cache=True)
+def _largest_step_squared(p, u):  # pragma: no cover - compiled
+    """(max_i |u_i|², whether every position is finite) in one pass over (N, 2) arrays."""
+    big = 0.0
+    finite = True
+    for i in range(u.shape[0]):
+        s = u[i, 0] * u[i, 0] + u[i, 1] * u[i, 1]
+        if s > big or s != s:
+            big = s if s == s else math.inf
+        finite = finite and math.isfinite(p[i, 0]) and math.isfinite(p[i, 1])
+    return big, finite
+
+
 def _check(positions: np.ndarray, dx: np.ndarray, diameter: float, lx: float) -> tuple:
     p = np.ascontiguousarray(positions, dtype=np.float64)
     u = np.ascontiguousarray(dx, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 2 or u.shape != p.shape:
         raise InputError(f"positions {p.shape} and dx {u.shape} must both have shape (N, 2)")
-    reach = math.sqrt(float(np.einsum("ij,ij->i", u, u).max())) if p.shape[0] else 0.0
-    if not (math.isfinite(reach) and math.isfinite(float(p.sum()))):
+    big, finite = _largest_step_squared(p, u) if p.shape[0] else (0.0, True)
+    reach = math.sqrt(big)
+    if not (math.isfinite(reach) and finite):
         raise InputError("positions and displacements must be finite")
     if diameter + 2.0 * reach >= 0.5 * lx:
         raise InputError(
