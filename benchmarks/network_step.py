@@ -219,8 +219,12 @@ def interleaved(phase: str, steps: int, label: str, install, chunk: int = 50) ->
 
 
 def kernels_installer(kernels):
-    """``install`` for :func:`interleaved`: the flow kernels module ``kernels`` as baseline."""
+    """``install`` for :func:`interleaved`: the flow kernels module ``kernels`` as baseline
+    (kernels added since, e.g. ``pore_graph``, are taken from the current module)."""
     current = porenet.flow._k
+    for name, value in vars(current).items():
+        if not name.startswith("__") and not hasattr(kernels, name):
+            setattr(kernels, name, value)
 
     def install(baseline: bool) -> None:
         for user in KERNEL_USERS:
