@@ -753,6 +753,21 @@ def conductance_exponent(
 
 
 @njit(cache=True)
+def changed_entries(w, ln, w0, l0, limit, out):  # pragma: no cover - compiled
+    """Positions i where ``w[i] != w0[i]`` or ``ln[i] != l0[i]`` (as numpy's ``!=``: NaN is
+    always changed, ±0 equal), written to ``out``; returns their number, or −1 as soon as
+    there are more than ``limit`` (the caller then evaluates everything)."""
+    c = 0
+    for i in range(w.shape[0]):
+        if w[i] != w0[i] or ln[i] != l0[i]:
+            if c == limit:
+                return -1
+            out[c] = i
+            c += 1
+    return c
+
+
+@njit(cache=True)
 def conductance_finish(w, ln, d, mu, kexp, seg, nk, kinf, xn, kn, g):  # pragma: no cover
     """Second half: κ/d² = exp(arg) (computed by numpy between the two halves, so the values
     equal the curve's), the dilute rule above the table, then g = w·d·κ/(μ·l)."""

@@ -131,7 +131,8 @@ class ConductanceCache:
     there now: the result is always identical to a fresh :func:`throat_conductance`. In a
     jammed layer almost nothing moves (in the 40×40 benchmark state, 16 grains by round-off)
     and the curve evaluation was half of the throat cost of a step; elsewhere every throat
-    changes and the check costs two comparisons per throat."""
+    changes and the check (compiled, :func:`porenet._flow_kernels.changed_entries`) stops
+    after the first quarter of the throats that changed."""
 
     def __init__(self, diameter: float, viscosity: float, curve: Any) -> None:
         self.diameter = float(diameter)
@@ -140,15 +141,25 @@ class ConductanceCache:
         self._w: np.ndarray | None = None
         self._l: np.ndarray | None = None
         self._g: np.ndarray | None = None
+        self._changed = np.empty(0, np.int64)
 
     def __call__(self, width: np.ndarray, length: np.ndarray) -> np.ndarray:
         """g (m³/(Pa·s)) of the throats, read-only."""
         w = np.asarray(width, dtype=float)
         ln = np.asarray(length, dtype=float)
         g = None
-        if self._g is not None and self._w.shape == w.shape and self._l.shape == ln.shape:
-            changed = np.flatnonzero((w != self._w) | (ln != self._l))
-            if changed.size <= w.size // 4:
+        same = self._g is not None and self._w.shape == w.shape and self._l.shape == ln.shape
+        if same and w.ndim == 1 and ln.shape == w.shape:
+            limit = w.size // 4
+            if self._changed.size != limit + 1:
+                self._changed = np.empty(limit + 1, np.int64)
+            # a compiled scan, which stops once more than a quarter of the throats changed
+            count = _k.changed_entries(
+                np.ascontiguousarray(w), np.ascontiguousarray(ln), self._w, self._l, limit,
+                self._changed,
+            )  # fmt: skip
+            if count >= 0:
+                changed = self._changed[:count]
                 g = self._g.copy()
                 if changed.size:
                     try:

@@ -803,3 +803,19 @@ def test_the_papers_40x40_runs_stay_on_the_plain_factor_path(porosity):
         largest = max(largest, sim._solver._compiled.lnz)
     assert not sim._solver._compiled.smoothed
     assert 3 * largest < _LaggedCholeskyCG.SMOOTHED_FROM_ENTRIES
+
+
+def test_changed_entries_is_numpys_comparison_and_stops_past_its_limit():
+    rng = np.random.default_rng(9)
+    w0, l0 = rng.uniform(1, 2, 500), rng.uniform(1, 2, 500)
+    w, ln = w0.copy(), l0.copy()
+    w[[5, 300]] += 1e-16 * w[[5, 300]]
+    ln[[7, 300]] = np.nan
+    w0[11], w[11] = 0.0, -0.0  # equal, as for numpy
+    out = np.empty(200, np.int64)
+    expected = np.flatnonzero((w != w0) | (ln != l0))
+    assert expected.size == 3
+    count = k.changed_entries(w, ln, w0, l0, 3, out)
+    assert count == 3 and np.array_equal(out[:count], expected)
+    assert k.changed_entries(w, ln, w0, l0, 2, out) == -1  # more than the limit
+    assert k.changed_entries(w0, l0, w0, l0, 0, out) == 0
