@@ -1067,24 +1067,69 @@ def _certify(
     on its line).
     """
     det, o0, o1 = _quad_tests(px, y, inc)
-    ne, h = inc.n_edges, inc.n_hull
-    tol = -INCIRCLE_RTOL * inc.s4
-    bad_h = inv_h = _EMPTY
+    ok, bad, inv, bad_h, inv_h = _classify_quads(
+        det, o0, o1, inc.n_edges, inc.n_hull, -INCIRCLE_RTOL * inc.s4
+    )
+    return bool(ok), bad, inv, bad_h, inv_h
+
+
+@njit(cache=True)
+def _holds_somewhere(v, lo, hi, below, strict):  # pragma: no cover - compiled
+    """Whether ``v[lo:hi].min()`` is below ``below`` (< if ``strict``, else ≤), as numpy
+    decides it: never when the block holds a NaN (its min is NaN) or is empty."""
+    found = False
+    for i in range(lo, hi):
+        x = v[i]
+        if x != x:
+            return False
+        if x < below or (not strict and x == below):
+            found = True
+    return found
+
+
+@njit(cache=True)
+def _classify_quads(det, o0, o1, ne, h, tol):  # pragma: no cover - compiled
+    """The verdicts of :func:`_certify` from the quad tests, in one pass per block (numpy's
+    min-then-flatnonzero logic, NaN included; see :func:`_holds_somewhere`)."""
+    empty = np.zeros(0, dtype=np.int64)
+    bad_h = empty
+    inv_h = empty
     if h:
-        if o0[ne : ne + h].min() <= 0.0:
-            return False, _EMPTY, _EMPTY, _EMPTY, _EMPTY
-        ok = o1[ne : ne + h]
-        if ok.min() <= 0.0:
-            inv_h = np.flatnonzero(ok <= 0.0)
-        dh = det[ne:]
-        if dh.min() < tol:
-            bad_h = np.unique(np.flatnonzero(dh < tol) % h)
-    di = det[:ne]
-    bad = np.flatnonzero(di < tol) if di.min() < tol else _EMPTY
-    if o0[:ne].min() <= 0.0 or o1[:ne].min() <= 0.0:
-        inv = np.flatnonzero((o0[:ne] <= 0.0) | (o1[:ne] <= 0.0))
-        return True, bad, inv, bad_h, inv_h
-    return True, bad, _EMPTY, bad_h, inv_h
+        if _holds_somewhere(o0, ne, ne + h, 0.0, False):
+            return False, empty, empty, empty, empty
+        if _holds_somewhere(o1, ne, ne + h, 0.0, False):
+            out = np.empty(h, dtype=np.int64)
+            c = 0
+            for i in range(h):
+                if o1[ne + i] <= 0.0:
+                    out[c] = i
+                    c += 1
+            inv_h = out[:c]
+        if _holds_somewhere(det, ne, det.shape[0], tol, True):
+            mark = np.zeros(h, dtype=np.bool_)
+            for i in range(ne, det.shape[0]):
+                if det[i] < tol:
+                    mark[(i - ne) % h] = True
+            bad_h = np.flatnonzero(mark)
+    bad = empty
+    if _holds_somewhere(det, 0, ne, tol, True):
+        out = np.empty(ne, dtype=np.int64)
+        c = 0
+        for i in range(ne):
+            if det[i] < tol:
+                out[c] = i
+                c += 1
+        bad = out[:c]
+    inv = empty
+    if _holds_somewhere(o0, 0, ne, 0.0, False) or _holds_somewhere(o1, 0, ne, 0.0, False):
+        out = np.empty(ne, dtype=np.int64)
+        c = 0
+        for i in range(ne):
+            if o0[i] <= 0.0 or o1[i] <= 0.0:
+                out[c] = i
+                c += 1
+        inv = out[:c]
+    return True, bad, inv, bad_h, inv_h
 
 
 def _orient_one(px: np.ndarray, y: np.ndarray, lx: float, a: int, b: int, c: int) -> float:

@@ -611,6 +611,54 @@ def test_flip_patch_kernels_equal_their_numpy_statements():
     assert np.array_equal(np.delete(tris, tt, 0), np.delete(tri.triangles, tt, 0))
 
 
+def _classify_reference(det, o0, o1, ne, h, tol):
+    """The numpy statement of the certification verdicts (porenet.triangulation._certify
+    before its classification was compiled)."""
+    empty = np.zeros(0, dtype=np.int64)
+    bad_h = inv_h = empty
+    if h:
+        if o0[ne : ne + h].min() <= 0.0:
+            return False, empty, empty, empty, empty
+        ok = o1[ne : ne + h]
+        if ok.min() <= 0.0:
+            inv_h = np.flatnonzero(ok <= 0.0)
+        dh = det[ne:]
+        if dh.min() < tol:
+            bad_h = np.unique(np.flatnonzero(dh < tol) % h)
+    di = det[:ne]
+    bad = np.flatnonzero(di < tol) if di.min() < tol else empty
+    if o0[:ne].min() <= 0.0 or o1[:ne].min() <= 0.0:
+        return True, bad, np.flatnonzero((o0[:ne] <= 0.0) | (o1[:ne] <= 0.0)), bad_h, inv_h
+    return True, bad, empty, bad_h, inv_h
+
+
+def test_quad_classification_equals_its_numpy_statement():
+    """Failing, inverted and boundary verdicts from the quad tests: the compiled pass against
+    the numpy it replaced, on random signs, exact zeros and NaNs in every block."""
+    from porenet.triangulation import _classify_quads
+
+    rng = np.random.default_rng(21)
+    ne, h = 200, 20
+    size = ne + 3 * h
+    tol = -1e-3
+    for trial in range(400):
+        det = rng.normal(1.0, 0.3, size) + rng.choice([0.0, -2.0], size, p=[0.98, 0.02])
+        o0 = rng.normal(1.0, 0.3, size) + rng.choice([0.0, -2.0], size, p=[0.995, 0.005])
+        o1 = rng.normal(1.0, 0.3, size) + rng.choice([0.0, -2.0], size, p=[0.99, 0.01])
+        if trial % 7 == 0:
+            o1[rng.integers(0, size)] = 0.0
+        if trial % 11 == 0:
+            for a in (det, o0, o1):
+                a[rng.integers(0, size)] = np.nan
+        for hh in (h, 0):
+            n_cols = ne + 3 * hh
+            got = _classify_quads(det[:n_cols], o0[:n_cols], o1[:n_cols], ne, hh, tol)
+            ref = _classify_reference(det[:n_cols], o0[:n_cols], o1[:n_cols], ne, hh, tol)
+            assert bool(got[0]) == ref[0]
+            for a, b in zip(got[1:], ref[1:], strict=True):
+                np.testing.assert_array_equal(a, b)
+
+
 def test_a_non_manifold_qhull_result_is_a_clear_solver_error():
     """Qhull can return an edge bounding three triangles for extremely elongated boxes
     (4 × 88066 grains, found by the random --set test; such grids are now refused up front);
