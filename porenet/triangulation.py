@@ -199,6 +199,29 @@ def _canonical_rotation(
 
 
 @njit(cache=True)
+def _widest_edge(x, edges, te, lx):  # pragma: no cover - compiled
+    """max over the edges ``te`` of |x_j − x_i| at minimum image (NaN if one is NaN), as
+    numpy's ``np.abs(dx - lx * np.rint(dx / lx)).max()``."""
+    widest = 0.0
+    for e in te:
+        dx = x[edges[e, 1]] - x[edges[e, 0]]
+        dx -= lx * np.rint(dx / lx)
+        a = abs(dx)
+        if a != a:
+            return a
+        if a > widest:
+            widest = a
+    return widest
+
+
+@njit(cache=True)
+def _edge_shifts_of(edge_shift, edges, te, x, lx):  # pragma: no cover - compiled
+    """edge_shift[e] for the edges ``te``, in place (:func:`_edge_shift_from`)."""
+    for e in te:
+        edge_shift[e] = np.int64(np.rint((x[edges[e, 0]] - x[edges[e, 1]]) / lx))
+
+
+@njit(cache=True)
 def _rotate_changed(tris, shifts, tri_edges, tt, x, lx):  # pragma: no cover - compiled
     """For the triangles ``tt``, in place: the minimum-image shifts (:func:`_min_image_shifts`)
     and the canonical rotation (:func:`_canonical_rotation`, the first smallest key)."""
@@ -1621,10 +1644,8 @@ def _finish(
     inc, cols = _patch_inc(inc, fl.quad, te, x, lx, hull, chains)
     if certify and cols.size and not _certify_cols(px, y, inc, cols):
         return "certify"
-    ee = fl.edges[te]
-    new_dx = x[ee[:, 1]] - x[ee[:, 0]]
-    new_dx -= lx * np.rint(new_dx / lx)
-    if te.size and np.abs(new_dx).max() >= MAX_EDGE_DX_FRACTION * lx:
+    xc = np.ascontiguousarray(x)
+    if te.size and _widest_edge(xc, fl.edges, te, float(lx)) >= MAX_EDGE_DX_FRACTION * lx:
         return "edge_dx"
     tris, tri_edges = fl.tris, fl.tri_edges
     if wrapped:
@@ -1633,9 +1654,9 @@ def _finish(
         edge_shift = _edge_shift_from(x, lx, fl.edges)
     else:
         shifts = _resized(tri.shifts, tris.shape[0])
-        _rotate_changed(tris, shifts, tri_edges, tt, np.ascontiguousarray(x), float(lx))
+        _rotate_changed(tris, shifts, tri_edges, tt, xc, float(lx))
         edge_shift = _resized(tri.edge_shift, fl.edges.shape[0])
-        edge_shift[te] = _edge_shift_from(x, lx, fl.edges[te])
+        _edge_shifts_of(edge_shift, fl.edges, te, xc, float(lx))
     return _with_inc(
         tri,
         inc,

@@ -555,11 +555,14 @@ def test_flip_patch_kernels_equal_their_numpy_statements():
         _canonical_rotation,
         _columns_pass,
         _edge_cols,
+        _edge_shift_from,
+        _edge_shifts_of,
         _min_image_shifts,
         _offsets,
         _patch_flip_columns,
         _quad_tests_reference,
         _rotate_changed,
+        _widest_edge,
     )
 
     pos, lx, ly = rrn(12, 12, seed=5)
@@ -609,6 +612,17 @@ def test_flip_patch_kernels_equal_their_numpy_statements():
     assert np.array_equal(tris[tt], ref_t) and np.array_equal(shifts[tt], ref_s)
     assert np.array_equal(edges[tt], ref_e)
     assert np.array_equal(np.delete(tris, tt, 0), np.delete(tri.triangles, tt, 0))
+    # the changed edges' span (the minimum-image limit) and their shifts
+    ee = tri.edges[te]
+    span = x[ee[:, 1]] - x[ee[:, 0]]
+    span -= lx * np.rint(span / lx)
+    assert _widest_edge(x, tri.edges, te, lx) == np.abs(span).max()
+    edge_shift = tri.edge_shift.copy()
+    expected = edge_shift.copy()
+    wrapped = x + lx * rng.integers(-1, 2, x.size)  # images: non-zero shifts
+    expected[te] = _edge_shift_from(wrapped, lx, tri.edges[te])
+    _edge_shifts_of(edge_shift, tri.edges, te, wrapped, lx)
+    assert np.array_equal(edge_shift, expected) and np.abs(expected[te]).max() >= 1
 
 
 def _classify_reference(det, o0, o1, ne, h, tol):
