@@ -202,16 +202,11 @@ def _canonical_rotation(
 def _widest_edge(x, edges, te, lx):  # pragma: no cover - compiled
     """max over the edges ``te`` of |x_j − x_i| at minimum image (NaN if one is NaN), as
     numpy's ``np.abs(dx - lx * np.rint(dx / lx)).max()``."""
-    widest = 0.0
-    for e in te:
-        dx = x[edges[e, 1]] - x[edges[e, 0]]
-        dx -= lx * np.rint(dx / lx)
-        a = abs(dx)
-        if a != a:
-            return a
-        if a > widest:
-            widest = a
-    return widest
+    span = np.empty(te.shape[0])
+    for r in range(te.shape[0]):
+        dx = x[edges[te[r], 1]] - x[edges[te[r], 0]]
+        span[r] = dx - lx * np.rint(dx / lx)
+    return np.abs(span).max()  # (numba's max propagates NaN, as numpy's)
 
 
 @njit(cache=True)

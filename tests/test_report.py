@@ -89,12 +89,15 @@ def test_tiny_report_end_to_end(tmp_path):
     # (Δt, Δp ×2, reservoirs, step cap, l = 2w, slide, project)
     span = numbers["run_makespan"]
     assert span["runs"] == 3 * 2 + 8 and 0.0 < span["makespan_s"] < 600.0
-    assert 0.0 < span["busy_s"] <= span["makespan_s"] + 1.0 and span["busy_s"] <= span["run_s"]
+    # (busy ≤ run time up to the rounding of file times: equal when no two runs overlap)
+    slack = 1e-6 * span["runs"]
+    assert 0.0 < span["busy_s"] <= span["makespan_s"] + 1.0
+    assert span["busy_s"] <= span["run_s"] + slack
     assert span["main"]["runs"] == 3 * 2 and 0.0 < span["main"]["busy_s"] <= span["busy_s"]
     assert f"Computing its {span['runs']} runs" in text and "min wall time" in text
     parts = numbers["run_time_by_part"]  # main and the eight sensitivity cases
     assert len(parts) == 9 and sum(r["runs"] for r in parts) == span["runs"]
-    assert abs(sum(r["run_s"] for r in parts) - span["run_s"]) <= 1e-6 * span["run_s"]
+    assert abs(sum(r["run_s"] for r in parts) - span["run_s"]) <= slack
     assert abs(sum(r["share"] for r in parts) - 1.0) < 1e-9 and "## Computing time" in text
     # the comparison table: one row per statement of the paper, every row with a verdict
     quantities = [c["quantity"] for c in numbers["comparison"]]
