@@ -237,11 +237,16 @@ def _column_means(a):  # pragma: no cover - compiled
 def mean_displacement(dx: np.ndarray) -> np.ndarray:
     """The centre-of-mass displacement ⟨dx⟩ (2,) of equal-mass grains, m (zeros for none).
 
-    Compiled; equal bit for bit to ``dx.mean(axis=0)``, at a tenth of its cost (numpy reduces
-    an (N, 2) array over its outer axis slowly: ≈ 25 µs for 1600 grains, run three times a
-    step)."""
-    a = np.ascontiguousarray(_as_vectors("dx", dx))
-    return _column_means(a) if a.shape[0] else np.zeros(2)
+    Equal bit for bit to ``dx.mean(axis=0)``: for a C-ordered array (the simulation's) a
+    compiled row-by-row sum, which is what numpy computes there, at a tenth of its cost (numpy
+    reduces an (N, 2) array over its outer axis slowly: ≈ 25 µs for 1600 grains, run three
+    times a step); any other layout goes to numpy itself."""
+    a = _as_vectors("dx", dx)
+    if a.shape[0] == 0:
+        return np.zeros(2)
+    if not a.flags.c_contiguous:  # (numpy sums a contiguous column pairwise instead)
+        return a.mean(axis=0)
+    return _column_means(a)
 
 
 def to_centre_of_mass_frame(dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -309,13 +314,13 @@ def _row_norms(v, out):  # pragma: no cover - compiled
 
 
 def mean_speed(velocities: np.ndarray) -> float:
-    """Mean grain speed ⟨|v_i|⟩ (m/s) of velocities (N, 2) in m/s; 0 for no grains.
+    """Mean grain speed ⟨|v_i|⟩ (m/s) of velocities (N, 2) in m/s; NaN for no grains.
 
     The speeds come from a compiled pass, their mean from numpy (pairwise summation): the
     value is bitwise ``float(np.sqrt((v**2).sum(axis=1)).mean())``, without its temporaries."""
     v = np.ascontiguousarray(_as_vectors("velocities", velocities))
     if v.shape[0] == 0:
-        return 0.0
+        return math.nan  # (numpy's mean of nothing, without its warning)
     speeds = np.empty(v.shape[0])
     _row_norms(v, speeds)
     return float(speeds.mean())
@@ -373,8 +378,8 @@ class SteadyStateMonitor:
                 f"dx has {dx.shape[0]} grains, the monitor was started with {self._cum.shape[0]}"
             )
         # S += dx − ⟨dx⟩ in one compiled pass (the arithmetic of `S += dx - mean`)
-        dx = np.ascontiguousarray(dx)
-        _accumulate(self._cum, dx, mean_displacement(dx))
+        mean = mean_displacement(dx)
+        _accumulate(self._cum, np.ascontiguousarray(dx), mean)
         self.steps += 1
         if self.steps % self.stride == 0:
             self._snaps.append((self.steps, self._cum.copy()))

@@ -238,7 +238,7 @@ def test_monitor_kernels_reproduce_their_numpy_statements_bit_for_bit():
         assert mean_speed(v) == float(np.sqrt((v**2).sum(axis=1)).mean())
     ref[3, 1] = np.nan
     assert math.isnan(_largest_distance(cum, ref))  # as numpy's max: NaN propagates
-    assert mean_speed(np.zeros((0, 2))) == 0.0
+    assert math.isnan(mean_speed(np.zeros((0, 2))))
     with pytest.raises(InputError, match="velocities has shape"):
         mean_speed(np.zeros((4, 3)))
 
@@ -251,6 +251,9 @@ def test_mean_displacement_is_numpys_column_mean_bit_for_bit():
         n = int(rng.integers(1, 3000))
         dx = rng.normal(size=(n, 2)) * rng.lognormal(0.0, 5.0, size=(n, 1))  # cancellations
         assert np.array_equal(mean_displacement(dx), dx.mean(axis=0))
+        f = np.asfortranarray(dx)  # numpy sums a contiguous column pairwise: so must we
+        assert np.array_equal(mean_displacement(f), f.mean(axis=0))
+        assert np.array_equal(mean_displacement(dx[::-1]), dx[::-1].mean(axis=0))
     assert np.array_equal(mean_displacement(np.zeros((0, 2))), np.zeros(2))
     with pytest.raises(InputError, match="dx has shape"):
         mean_displacement(np.zeros(5))

@@ -356,3 +356,9 @@ def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(
     assert main["largest"] == "pressure" and slide["largest"] == "contacts"
     assert cap["steps"] == 400 and slide["share"] == 0.5
     assert run_time_by_part(tmp_path / "nothing") == []
+    # a damaged summary is a run of unknown time (as run_makespan counts it), not an error
+    damaged = tmp_path / "sensitivity" / "contact_rule_slide" / "phi_0.800" / "seed_0001"
+    damaged.mkdir(parents=True)
+    (damaged / "summary.json").write_text("[1, 2]")
+    slide = next(r for r in run_time_by_part(tmp_path) if r["part"] == "contact_rule_slide")
+    assert slide["runs"] == 2 and slide["run_s"] == 60.0

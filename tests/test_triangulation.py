@@ -617,6 +617,9 @@ def test_flip_patch_kernels_equal_their_numpy_statements():
     span = x[ee[:, 1]] - x[ee[:, 0]]
     span -= lx * np.rint(span / lx)
     assert _widest_edge(x, tri.edges, te, lx) == np.abs(span).max()
+    x_nan = x.copy()
+    x_nan[tri.edges[te[3], 1]] = np.nan  # numpy's max propagates it, and so must the kernel
+    assert np.isnan(_widest_edge(x_nan, tri.edges, te, lx))
     edge_shift = tri.edge_shift.copy()
     expected = edge_shift.copy()
     wrapped = x + lx * rng.integers(-1, 2, x.size)  # images: non-zero shifts

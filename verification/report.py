@@ -565,11 +565,11 @@ def run_time_by_part(runs: Path) -> list[dict]:
     the name of the largest of them."""
     parts: dict[str, dict] = {}
     for f in sorted(runs.rglob("summary.json")):
-        rel = f.parent.relative_to(runs).parts
+        rel = f.parent.relative_to(runs).parts or (".",)
         name = rel[1] if rel[0] == "sensitivity" and len(rel) > 1 else rel[0]
         summary = read_json(f)
         if not isinstance(summary, dict):
-            continue
+            summary = {}  # a damaged summary: a run of unknown time (run_makespan counts it too)
         wall = float(summary.get("wall_time_s") or 0.0)
         row = parts.setdefault(name, {"part": name, "runs": 0, "run_s": 0.0, "steps": 0.0})
         row["runs"] += 1
