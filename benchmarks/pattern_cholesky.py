@@ -12,7 +12,7 @@ interior point method: 24–30 iterations on 2 800–2 950 rows) and times, per 
 * ``kernels``: the simplicial up-looking Cholesky of the pressure solve
   (:mod:`porenet._flow_kernels`, AMD ordering), the alternative that was measured and not used.
 
-The first two must give the same solution bit for bit. Times are medians over the matrices of
+The first two must give the same solutions bit for bit (every value set, every round). Times are medians over the matrices of
 each pattern, min over ``--repeat`` rounds.
 
     .venv/bin/python benchmarks/pattern_cholesky.py [--steps 3] [--out FILE]
@@ -119,17 +119,18 @@ class KernelCholesky:
         return x
 
 
-def iteration_ms(chol, values: list[np.ndarray], b: np.ndarray) -> tuple[float, np.ndarray]:
-    """Median time (ms) of factor + two solves over the value sets; the last solution."""
+def iteration_ms(chol, values: list[np.ndarray], b: np.ndarray) -> tuple[float, list]:
+    """Median time (ms) of factor + two solves over the value sets; every solution."""
     times = []
-    x = b
+    xs = []
     for data in values:
         t0 = time.perf_counter()
         chol.factor(data)
         x = chol.solve(b)
         chol.solve(-b)
         times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times)), x
+        xs.append(x)
+    return 1e3 * float(np.median(times)), xs
 
 
 def main() -> None:
@@ -155,7 +156,7 @@ def main() -> None:
             t_a, x_a = iteration_ms(in_place, r["data"], b)
             t_b, x_b = iteration_ms(set_values, r["data"], b)
             t_c, _ = iteration_ms(kernels, r["data"], b)
-            identical &= bool(np.array_equal(x_a, x_b))
+            identical &= all(np.array_equal(a, b) for a, b in zip(x_a, x_b, strict=True))
             for key, t in zip(best, (t_a, t_b, t_c), strict=True):
                 best[key] = min(best[key], t)
         row = {
