@@ -431,7 +431,6 @@ def _patch_flip_columns(qidx, off, quad, te, x, syn_x, msrc, hull, e_old, lx):  
     (its k), and the x offsets of those columns (:func:`_offsets`, the same arithmetic).
     Returns the changed columns: ``te``, then the hull columns."""
     n = x.shape[0]
-    ns = syn_x.shape[0]
     nh = 0
     for e in te:
         if quad[e, 3] < 0:
@@ -452,13 +451,21 @@ def _patch_flip_columns(qidx, off, quad, te, x, syn_x, msrc, hull, e_old, lx):  
             for k in range(4):
                 qidx[k, e] = quad[e, k]
     for c in cols:
-        i0 = qidx[0, c]
-        x0 = x[i0] if i0 < n else (syn_x[i0 - n] if i0 < n + ns else x[msrc[i0 - n - ns]])
+        x0 = _extended_x(qidx[0, c], x, syn_x, msrc)
         for k in range(3):
-            i = qidx[k + 1, c]
-            xk = x[i] if i < n else (syn_x[i - n] if i < n + ns else x[msrc[i - n - ns]])
-            off[k, c] = lx * np.rint((x0 - xk) / lx)
+            off[k, c] = lx * np.rint((x0 - _extended_x(qidx[k + 1, c], x, syn_x, msrc)) / lx)
     return cols
+
+
+@njit(cache=True, inline="always")
+def _extended_x(i, x, syn_x, msrc):  # pragma: no cover - compiled
+    """x of vertex i of the extended list [grains, synthetic vertices, mirrored hull grains]."""
+    n = x.shape[0]
+    if i < n:
+        return x[i]
+    if i < n + syn_x.shape[0]:
+        return syn_x[i - n]
+    return x[msrc[i - n - syn_x.shape[0]]]
 
 
 def _patch_inc(
@@ -1116,37 +1123,15 @@ def _classify_quads(det, o0, o1, ne, h, tol):  # pragma: no cover - compiled
         if _holds_somewhere(o0, ne, ne + h, 0.0, False):
             return False, empty, empty, empty, empty
         if _holds_somewhere(o1, ne, ne + h, 0.0, False):
-            out = np.empty(h, dtype=np.int64)
-            c = 0
-            for i in range(h):
-                if o1[ne + i] <= 0.0:
-                    out[c] = i
-                    c += 1
-            inv_h = out[:c]
+            inv_h = np.flatnonzero(o1[ne : ne + h] <= 0.0)
         if _holds_somewhere(det, ne, det.shape[0], tol, True):
-            mark = np.zeros(h, dtype=np.bool_)
-            for i in range(ne, det.shape[0]):
-                if det[i] < tol:
-                    mark[(i - ne) % h] = True
-            bad_h = np.flatnonzero(mark)
+            bad_h = np.unique(np.flatnonzero(det[ne:] < tol) % h)
     bad = empty
     if _holds_somewhere(det, 0, ne, tol, True):
-        out = np.empty(ne, dtype=np.int64)
-        c = 0
-        for i in range(ne):
-            if det[i] < tol:
-                out[c] = i
-                c += 1
-        bad = out[:c]
+        bad = np.flatnonzero(det[:ne] < tol)
     inv = empty
     if _holds_somewhere(o0, 0, ne, 0.0, False) or _holds_somewhere(o1, 0, ne, 0.0, False):
-        out = np.empty(ne, dtype=np.int64)
-        c = 0
-        for i in range(ne):
-            if o0[i] <= 0.0 or o1[i] <= 0.0:
-                out[c] = i
-                c += 1
-        inv = out[:c]
+        inv = np.flatnonzero((o0[:ne] <= 0.0) | (o1[:ne] <= 0.0))
     return True, bad, inv, bad_h, inv_h
 
 

@@ -583,8 +583,7 @@ def run_time_by_part(runs: Path) -> list[dict]:
         r["steps"] = round(r["steps"])
         r["share"] = r["run_s"] / total if total > 0 else 0.0
         r["steps_per_s"] = r["steps"] / r["run_s"] if r["run_s"] > 0 else None
-        split = r.get("split_s") or {}
-        r["split_s"] = split
+        split = r["split_s"]
         r["largest"] = max(split, key=split.get) if split else None
     return sorted(parts.values(), key=lambda r: -r["run_s"])
 
