@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -446,22 +446,63 @@ def summary_is_current(out: str | Path, summary: dict) -> bool:
     return True
 
 
+@dataclass
+class StopRequest:
+    """A Ctrl-C or SIGTERM seen while the run steps (``stop_requests``)."""
+
+    pending: bool = False
+    at: float = 0.0  # time.monotonic() of the first one
+
+
+REPEAT_STOPS_AT_ONCE = 1.0  # s: a repeat this much later raises at once (a person pressing again)
+
+
 @contextlib.contextmanager
-def interrupts_from_sigterm() -> Iterator[None]:
-    """Treat SIGTERM like Ctrl-C (a KeyboardInterrupt) inside the block (main thread only)."""
+def stop_requests() -> Iterator[StopRequest]:
+    """Inside the block Ctrl-C and SIGTERM ask the run to stop after the current step.
+
+    The handler only sets a flag that the step loop checks. A KeyboardInterrupt raised from
+    a signal handler lands wherever Python happens to be: inside a numba/llvmlite ctypes
+    callback, a ``__del__`` or a weakref callback (a kernel compiling on first use) Python
+    prints "Exception ignored" and drops it, and the run went on to the end (CI saw this).
+    A repeat at least ``REPEAT_STOPS_AT_ONCE`` later raises at once, for a step that takes
+    long (kernels compiling); if that raise is lost too, the flag still stops the run at the
+    step's end. Ctrl-C keeps Python's disposition when it is not the default one (a process
+    started with SIGINT ignored goes on ignoring it). Main thread only."""
+    request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield request
         return
 
     def handler(signum, frame):
-        raise KeyboardInterrupt
+        now = time.monotonic()
+        if not request.pending:
+            request.pending, request.at = True, now
+        elif now - request.at >= REPEAT_STOPS_AT_ONCE:
+            raise KeyboardInterrupt
 
     _initialise_petsc()  # PETSc installs its own SIGTERM handler when it starts: start it first
-    old = signal.signal(signal.SIGTERM, handler)
+    signals = [signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signals.append(signal.SIGINT)
+    old = {s: signal.signal(s, handler) for s in signals}
     try:
-        yield
+        yield request
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+        for s, h in old.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)
+
+
+def _stopping_on_request(request: StopRequest, then: Callable[[Simulation, Any], None] | None):
+    """The per-step callback ``then``, after which a pending stop request ends the run."""
+
+    def on_step(s: Simulation, diag: Any) -> None:
+        if then is not None:
+            then(s, diag)
+        if request.pending:
+            raise KeyboardInterrupt
+
+    return on_step
 
 
 def _initialise_petsc() -> None:
@@ -503,12 +544,12 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
     start_step = sim.state.step
     status = "step cap"
     try:
-        with interrupts_from_sigterm():
+        with stop_requests() as request:
             if sim.is_steady:
                 status = "steady"
             else:
                 status = sim.run(
-                    on_step=_with_snapshots(sim, out, progress),
+                    on_step=_stopping_on_request(request, _with_snapshots(sim, out, progress)),
                     should_checkpoint=lambda s: write_checkpoint(s, out),
                 )
     except KeyboardInterrupt:

@@ -248,18 +248,22 @@ def run_sweep(
         check_stored_config(config, t)
         is_finished(t.folder)  # a damaged folder is reported now, not after hours of runs
     if comm is not None and comm.Get_size() > 1:
-        mine = tasks[comm.Get_rank() :: comm.Get_size()]
-        results = [run_task(config, t) for t in mine]
-        gathered = comm.allgather(results)
-        return [r for part in gathered for r in part]
+        mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
+        gathered = [r for part in comm.allgather(mine) for r in part]  # every rank gets here
+        _raise_if_interrupted(gathered)
+        return gathered
     t0 = time.perf_counter()
     results: list[dict] = []
     done = 0
     if jobs <= 1:
-        for t in tasks:
-            results.append(run_task(config, t))
+
+        def report(t: SweepTask) -> None:
+            nonlocal done
             done += 1
             _status(stream, done, len(tasks), t0, t)
+
+        results = _until_interrupted(config, tasks, report)
+        _raise_if_interrupted(results)
         return results
     with ProcessPoolExecutor(max_workers=min(jobs, max(len(tasks), 1))) as pool:
         futures = [pool.submit(_run_task_args, (config, t)) for t in tasks]
@@ -280,6 +284,25 @@ def run_sweep(
                         os.kill(proc.pid, signal.SIGINT)
             raise
     return results
+
+
+def _until_interrupted(config: SimulationConfig, tasks: list[SweepTask], after=None) -> list[dict]:
+    """Run the tasks one after the other; a run that ends interrupted (Ctrl-C, SIGTERM) is the
+    last one started."""
+    results = []
+    for t in tasks:
+        results.append(run_task(config, t))
+        if after is not None:
+            after(t)
+        if results[-1].get("status") == "interrupted":
+            break
+    return results
+
+
+def _raise_if_interrupted(results: list[dict]) -> None:
+    """The sweep stops as Ctrl-C stops a command (exit code 130) when one of its runs did."""
+    if any(r.get("status") == "interrupted" for r in results):
+        raise KeyboardInterrupt
 
 
 def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:

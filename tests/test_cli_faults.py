@@ -373,6 +373,62 @@ def test_second_ctrl_c_while_the_final_files_are_written_is_held_back(tmp_path, 
     assert json.loads((tmp_path / "r" / "summary.json").read_text())["steps"] == 6
 
 
+def test_a_stop_request_swallowed_where_it_landed_still_stops_the_run(tmp_path):
+    """SIGTERM during a step stops the run at the step's end even where a KeyboardInterrupt
+    raised by the signal handler would have been dropped (here: a callback that swallows it,
+    as Python does in a numba/llvmlite ctypes callback or a ``__del__``)."""
+    from porenet import runner
+    from porenet.params import SimulationConfig
+
+    class SwallowingCallback:
+        def __call__(self, sim, diag):
+            if sim.state.step == 6:
+                try:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    time.sleep(0.05)  # the handler runs here
+                except KeyboardInterrupt:
+                    pass
+
+        def close(self):
+            pass
+
+    cfg = SimulationConfig().with_overrides(
+        {"network.nx": 8, "network.ny": 8, "run.max_steps": 10, "run.checkpoint_every": 4}
+    )
+    summary = runner.start_run(cfg, tmp_path / "r", progress=SwallowingCallback())
+    assert summary["status"] == "interrupted" and summary["steps"] == 6
+
+
+def test_stop_requests_flag_first_and_raise_on_a_later_repeat(monkeypatch):
+    from porenet import runner
+
+    with runner.stop_requests() as request:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)
+        assert request.pending
+        os.kill(os.getpid(), signal.SIGINT)  # a duplicate at once: still only the flag
+        time.sleep(0.01)
+        monkeypatch.setattr(runner, "REPEAT_STOPS_AT_ONCE", 0.0)
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)  # a later repeat: at once
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_stop_requests_leave_an_ignored_ctrl_c_ignored():
+    from porenet import runner
+
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with runner.stop_requests() as request:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            assert not request.pending
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def test_ctrl_c_during_start_up_leaves_a_resumable_folder(tmp_path, monkeypatch, capsys):
     from porenet import runner
 
@@ -554,3 +610,30 @@ def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path):
     assert len(folders) == 2, [str(f) for f in folders]
     for f in folders:
         assert json.loads((f / "summary.json").read_text())["status"] == "interrupted"
+
+
+def test_an_interrupted_serial_sweep_starts_no_further_run(tmp_path):
+    """Ctrl-C during `porenet sweep` (one job): the running run ends interrupted, the sweep
+    stops with exit code 130 and the runs after it never start (they used to start one after
+    the other, each needing its own Ctrl-C). The steady-state window longer than the step cap
+    keeps the run from ending by itself (see the parallel test above)."""
+    out = tmp_path / "s"
+    proc = _cli(
+        "sweep", "--grains", "8", "--set", "run.checkpoint_every=5", "--set",
+        "run.steady_window=1000000", "--porosity", "0.6,0.65", "--realizations", "1",
+        "--max-steps", "100000", "--out", str(out), start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    _wait_for(next_checkpoint := out / "phi_0.600" / "seed_0001" / "checkpoint.npz", 120)
+    first = next_checkpoint.stat().st_mtime_ns
+    t0 = time.monotonic()
+    while next_checkpoint.stat().st_mtime_ns == first:  # the run is stepping
+        assert time.monotonic() - t0 < 120, "the run wrote no second checkpoint"
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    folders = sorted(out.glob("*/seed_*"))
+    assert [f.parent.name for f in folders] == ["phi_0.600"], [str(f) for f in folders]
+    assert json.loads((folders[0] / "summary.json").read_text())["status"] == "interrupted"
