@@ -467,8 +467,8 @@ def stop_requests() -> Iterator[StopRequest]:
     prints "Exception ignored" and drops it, and the run went on to the end (CI saw this).
     A repeat at least ``REPEAT_STOPS_AT_ONCE`` later raises at once, for a step that takes
     long (kernels compiling); if that raise is lost too, the flag still stops the run at the
-    step's end. Ctrl-C keeps Python's disposition when it is not the default one (a process
-    started with SIGINT ignored goes on ignoring it). Main thread only."""
+    step's end. An ignored Ctrl-C stays ignored (a process started in the background with
+    SIGINT ignored goes on ignoring it). Main thread only."""
     request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
         yield request
@@ -483,7 +483,7 @@ def stop_requests() -> Iterator[StopRequest]:
 
     _initialise_petsc()  # PETSc installs its own SIGTERM handler when it starts: start it first
     signals = [signal.SIGTERM]
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signals.append(signal.SIGINT)
     old = {s: signal.signal(s, handler) for s in signals}
     try:

@@ -269,6 +269,19 @@ def _size_field(gmsh, exprs: list[str]) -> None:
         gmsh.option.setNumber(opt, 0)
 
 
+def _initialize_gmsh(gmsh) -> None:
+    """``gmsh.initialize`` that leaves Ctrl-C to Python. gmsh ≥ 4.9 sets SIGINT to its default
+    action (the process dies at once, no clean stop), and 4.15's ``finalize`` does not restore
+    Python's handler (in the wheel route a later Ctrl-C, or a test's own SIGINT, killed the
+    test process); 4.8 (Debian 12) does not touch SIGINT and has no ``interruptible``."""
+    import inspect
+
+    if "interruptible" in inspect.signature(gmsh.initialize).parameters:
+        gmsh.initialize(interruptible=False)
+    else:
+        gmsh.initialize()
+
+
 def _build(comm, builder, scale, ext, h) -> CellMesh:
     """Run ``builder`` on rank 0 (it adds the OCC model and the size field), mesh, distribute."""
     import time
@@ -280,7 +293,7 @@ def _build(comm, builder, scale, ext, h) -> CellMesh:
     t0 = time.perf_counter()
     present: list[str] = []
     if comm.rank == 0:
-        gmsh.initialize()
+        _initialize_gmsh(gmsh)
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("cell")
         try:

@@ -400,8 +400,18 @@ def test_a_stop_request_swallowed_where_it_landed_still_stops_the_run(tmp_path):
 
 
 def test_stop_requests_flag_first_and_raise_on_a_later_repeat(monkeypatch):
+    """(Ctrl-C at the default disposition first: an earlier test may have left it at SIG_DFL,
+    as gmsh.initialize does, or the suite may run with it ignored.)"""
     from porenet import runner
 
+    old = signal.signal(signal.SIGINT, signal.SIG_DFL)  # a handler stop_requests replaces
+    try:
+        _flag_then_raise(runner, monkeypatch)
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _flag_then_raise(runner, monkeypatch) -> None:
     with runner.stop_requests() as request:
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.01)
@@ -412,7 +422,7 @@ def test_stop_requests_flag_first_and_raise_on_a_later_repeat(monkeypatch):
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)  # a later repeat: at once
             time.sleep(0.05)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_DFL  # restored
 
 
 def test_stop_requests_leave_an_ignored_ctrl_c_ignored():

@@ -192,3 +192,19 @@ def test_converged_array_coarse_series_within_its_error():
     assert out["rel_error"] == out["richardson"]["gci_fine"] > 0
     assert out["K"] == out["richardson"]["extrapolated"]
     assert abs(out["K"] / ref["K"] - 1.0) <= out["rel_error"] + ref["rounding"], out["K"]
+
+
+def test_meshing_leaves_ctrl_c_to_python():
+    """gmsh ≥ 4.9 sets SIGINT to its default action and 4.15 does not restore Python's
+    handler: after a cell is meshed Ctrl-C must still raise KeyboardInterrupt."""
+    import signal
+
+    from stokes_cell.geometry import create_cell_mesh
+
+    before = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        create_cell_mesh(CellParams(w_over_d=1.5, sphere=False), MeshParams(h=0.5))
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
