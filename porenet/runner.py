@@ -448,27 +448,37 @@ def summary_is_current(out: str | Path, summary: dict) -> bool:
 
 @dataclass
 class StopRequest:
-    """A Ctrl-C or SIGTERM seen while the run steps (``stop_requests``)."""
+    """A Ctrl-C or SIGTERM seen inside ``stop_requests``."""
 
     pending: bool = False
     at: float = 0.0  # time.monotonic() of the first one
+    closing: bool = False  # the handlers are being put back: a repeat no longer raises
 
 
 REPEAT_STOPS_AT_ONCE = 1.0  # s: a repeat this much later raises at once (a person pressing again)
 
 
-@contextlib.contextmanager
-def stop_requests() -> Iterator[StopRequest]:
-    """Inside the block Ctrl-C and SIGTERM ask the run to stop after the current step.
+def _handled(sig: int) -> bool:
+    """Whether to take ``sig`` over: not when it is ignored (a process started in the
+    background with Ctrl-C ignored goes on ignoring it), nor, for Ctrl-C, when a handler
+    Python cannot put back (one installed by C code) has it."""
+    h = signal.getsignal(sig)
+    return h is not signal.SIG_IGN and (h is not None or sig == signal.SIGTERM)
 
-    The handler only sets a flag that the step loop checks. A KeyboardInterrupt raised from
-    a signal handler lands wherever Python happens to be: inside a numba/llvmlite ctypes
-    callback, a ``__del__`` or a weakref callback (a kernel compiling on first use) Python
-    prints "Exception ignored" and drops it, and the run went on to the end (CI saw this).
-    A repeat at least ``REPEAT_STOPS_AT_ONCE`` later raises at once, for a step that takes
-    long (kernels compiling); if that raise is lost too, the flag still stops the run at the
-    step's end. An ignored Ctrl-C stays ignored (a process started in the background with
-    SIGINT ignored goes on ignoring it). Main thread only."""
+
+@contextlib.contextmanager
+def stop_requests(start_petsc: bool = True) -> Iterator[StopRequest]:
+    """Inside the block Ctrl-C and SIGTERM only ask to stop: the handler sets a flag that the
+    step loop (or the sweep's loop) checks.
+
+    A KeyboardInterrupt raised from a signal handler lands wherever Python happens to be:
+    inside a numba/llvmlite ctypes callback, a ``__del__`` or a weakref callback (a kernel
+    compiling on first use) Python prints "Exception ignored" and drops it, and the run went
+    on to the end (CI saw this). A repeat at least ``REPEAT_STOPS_AT_ONCE`` later raises at
+    once, for a step that takes long (kernels compiling); if that raise is lost too, the flag
+    still stops the run at the step's end. PETSc replaces the SIGTERM handler when it starts,
+    so it is started first (``start_petsc``; a sweep's parent, which forks workers, must not),
+    and the handler from before PETSc is put back at the end. Main thread only."""
     request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
         yield request
@@ -478,18 +488,20 @@ def stop_requests() -> Iterator[StopRequest]:
         now = time.monotonic()
         if not request.pending:
             request.pending, request.at = True, now
-        elif now - request.at >= REPEAT_STOPS_AT_ONCE:
+        elif now - request.at >= REPEAT_STOPS_AT_ONCE and not request.closing:
             raise KeyboardInterrupt
 
-    _initialise_petsc()  # PETSc installs its own SIGTERM handler when it starts: start it first
-    signals = [signal.SIGTERM]
-    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-        signals.append(signal.SIGINT)
-    old = {s: signal.signal(s, handler) for s in signals}
+    signals = [s for s in (signal.SIGTERM, signal.SIGINT) if _handled(s)]
+    before = {s: signal.getsignal(s) for s in signals}
+    if start_petsc:
+        _initialise_petsc()
+    for s in signals:
+        signal.signal(s, handler)
     try:
         yield request
     finally:
-        for s, h in old.items():
+        request.closing = True
+        for s, h in before.items():
             signal.signal(s, signal.SIG_DFL if h is None else h)
 
 
@@ -524,6 +536,7 @@ def deferred_signals() -> Iterator[list[int]]:
         yield caught
         return
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: h for s, h in old.items() if h is not signal.SIG_IGN}  # ignored stays ignored
 
     def hold(signum, frame):
         caught.append(signum)
@@ -543,8 +556,10 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
     t0 = time.perf_counter()
     start_step = sim.state.step
     status = "step cap"
-    try:
-        with stop_requests() as request:
+    # the whole stop, final files included, inside stop_requests: a signal between the run
+    # and the held-back writing of the final files does not kill the process
+    with stop_requests() as request:
+        try:
             if sim.is_steady:
                 status = "steady"
             else:
@@ -552,24 +567,32 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
                     on_step=_stopping_on_request(request, _with_snapshots(sim, out, progress)),
                     should_checkpoint=lambda s: write_checkpoint(s, out),
                 )
-    except KeyboardInterrupt:
-        status = "interrupted"
-    except LayerTornError as exc:
-        status = "layer torn"
-        sim.stop_reason = str(exc)
-    except InputError as exc:  # a consequence of the parameters, met during the run
-        last = sim.state.step - sim.state.step % sim.config.run.checkpoint_every
-        raise RunStoppedError(sim.state.step, last, str(exc), out) from None
-    finally:
-        if progress is not None:
-            progress.close()
-    wall = time.perf_counter() - t0
-    # checkpoint.npz is only ever written at multiples of checkpoint_every (see module docstring)
-    with contextlib.suppress(KeyboardInterrupt), deferred_signals():
-        # a second Ctrl-C (or SIGTERM) while the final files are written is held back
-        summary = finish(
-            sim, out, status=status, wall_time=wall, steps_this_session=sim.state.step - start_step
-        )
+            if request.pending:  # arrived after the last step's check
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            status = "interrupted"
+        except LayerTornError as exc:
+            status = "layer torn"
+            sim.stop_reason = str(exc)
+        except InputError as exc:  # a consequence of the parameters, met during the run
+            last = sim.state.step - sim.state.step % sim.config.run.checkpoint_every
+            raise RunStoppedError(sim.state.step, last, str(exc), out) from None
+        finally:
+            request.closing = True  # from here a repeat only sets the flag: the stop is on
+            if progress is not None:
+                progress.close()
+        wall = time.perf_counter() - t0
+        # checkpoint.npz is only ever written at multiples of checkpoint_every (see the module
+        # docstring); a further Ctrl-C (or SIGTERM) while the final files are written is held
+        # back
+        with contextlib.suppress(KeyboardInterrupt), deferred_signals():
+            summary = finish(
+                sim,
+                out,
+                status=status,
+                wall_time=wall,
+                steps_this_session=sim.state.step - start_step,
+            )
     return summary
 
 

@@ -17,7 +17,7 @@ import os
 import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -249,60 +249,106 @@ def run_sweep(
         is_finished(t.folder)  # a damaged folder is reported now, not after hours of runs
     if comm is not None and comm.Get_size() > 1:
         mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
-        gathered = [r for part in comm.allgather(mine) for r in part]  # every rank gets here
-        _raise_if_interrupted(gathered)
-        return gathered
+        parts = comm.allgather(mine)  # every rank gets here, interrupted or not
+        if any(stopped for _, stopped in parts):
+            raise KeyboardInterrupt
+        return [r for part, _ in parts for r in part]
     t0 = time.perf_counter()
     results: list[dict] = []
     done = 0
-    if jobs <= 1:
 
-        def report(t: SweepTask) -> None:
-            nonlocal done
+    def report(task: SweepTask, summary: dict) -> None:
+        nonlocal done
+        results.append(summary)
+        if summary.get("status") in FINISHED:
             done += 1
-            _status(stream, done, len(tasks), t0, t)
+            _status(stream, done, len(tasks), t0, task)
 
-        results = _until_interrupted(config, tasks, report)
-        _raise_if_interrupted(results)
-        return results
-    with ProcessPoolExecutor(max_workers=min(jobs, max(len(tasks), 1))) as pool:
+    if jobs <= 1:
+        stopped = _until_interrupted(config, tasks, report)[1]
+    else:
+        _in_pool(config, tasks, jobs, report)  # raises KeyboardInterrupt when stopped
+        stopped = any(r.get("status") == "interrupted" for r in results)  # a worker's own
+    if stopped:
+        raise KeyboardInterrupt  # the sweep ends as Ctrl-C ends a command (exit code 130)
+    return results
+
+
+def _until_interrupted(
+    config: SimulationConfig, tasks: list[SweepTask], report=None
+) -> tuple[list[dict], bool]:
+    """Run the tasks one after the other until one ends interrupted (Ctrl-C, SIGTERM); one
+    that arrives between runs also starts no further run. Returns the summaries and whether
+    the sweep was stopped. Never raises KeyboardInterrupt (under MPI every rank must reach
+    the exchange of results): an interrupted start counts as an interrupted run."""
+    from porenet.runner import stop_requests
+
+    results: list[dict] = []
+    with stop_requests() as request:
+        for t in tasks:
+            if request.pending:
+                break
+            try:
+                summary = run_task(config, t)
+            except KeyboardInterrupt:
+                summary = {"status": "interrupted", "folder": str(t.folder)}
+            results.append(summary)
+            if report is not None:
+                report(t, summary)
+            if summary.get("status") == "interrupted":
+                return results, True
+        return results, request.pending
+
+
+def _worker_signals(dispositions: dict) -> None:
+    """A pool worker starts with the parent's Ctrl-C disposition from before its wait loop
+    took the signals over, and SIGTERM raising KeyboardInterrupt outside runs (a run's own
+    stop_requests takes it over while the run steps)."""
+    for sig, h in dispositions.items():
+        signal.signal(sig, h)
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report) -> None:
+    """The tasks in a pool of ``jobs`` worker processes, ``report`` called in the parent as
+    each ends. On Ctrl-C or SIGTERM to the parent nothing new starts and the running workers
+    get SIGTERM, which stops their runs cleanly ("interrupted", resumable)."""
+    from porenet.runner import stop_requests
+
+    sigint = {signal.SIGINT: signal.getsignal(signal.SIGINT)}
+    if sigint[signal.SIGINT] is None:
+        sigint = {}
+    with ProcessPoolExecutor(
+        max_workers=min(jobs, max(len(tasks), 1)),
+        initializer=_worker_signals,
+        initargs=(sigint,),
+    ) as pool:
         futures = [pool.submit(_run_task_args, (config, t)) for t in tasks]
         try:
-            for fut in as_completed(futures):
-                task, summary = fut.result()
-                results.append(summary)
-                done += 1
-                _status(stream, done, len(tasks), t0, task)
+            # the parent only waits: it polls the flag (PETSc is not started here: the
+            # workers are forked from this process)
+            with stop_requests(start_petsc=False) as request:
+                waiting = set(futures)
+                while waiting:
+                    ended, waiting = wait(waiting, timeout=0.2, return_when=FIRST_COMPLETED)
+                    for fut in sorted(ended, key=futures.index):
+                        report(*fut.result())
+                    if request.pending:
+                        raise KeyboardInterrupt
         except BaseException as exc:
-            # a refused run or Ctrl-C: start nothing new; on Ctrl-C (or SIGTERM) also stop the
-            # running workers cleanly (their runs end "interrupted", resumable)
+            # a refused run or a stop: start nothing new; on a stop also stop the running
+            # workers cleanly
             for fut in futures:
                 fut.cancel()
             if isinstance(exc, KeyboardInterrupt):
                 for proc in list(getattr(pool, "_processes", {}).values()):
                     with contextlib.suppress(OSError, ValueError, AttributeError):
-                        os.kill(proc.pid, signal.SIGINT)
+                        os.kill(proc.pid, signal.SIGTERM)
             raise
-    return results
-
-
-def _until_interrupted(config: SimulationConfig, tasks: list[SweepTask], after=None) -> list[dict]:
-    """Run the tasks one after the other; a run that ends interrupted (Ctrl-C, SIGTERM) is the
-    last one started."""
-    results = []
-    for t in tasks:
-        results.append(run_task(config, t))
-        if after is not None:
-            after(t)
-        if results[-1].get("status") == "interrupted":
-            break
-    return results
-
-
-def _raise_if_interrupted(results: list[dict]) -> None:
-    """The sweep stops as Ctrl-C stops a command (exit code 130) when one of its runs did."""
-    if any(r.get("status") == "interrupted" for r in results):
-        raise KeyboardInterrupt
 
 
 def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:

@@ -25,7 +25,11 @@ for the array cell). Every local size is ``h`` times a fixed profile, so meshes 
 
 from __future__ import annotations
 
+import contextlib
+import inspect
 import math
+import signal
+import threading
 from dataclasses import dataclass, field
 
 from porenet.errors import InputError
@@ -269,13 +273,26 @@ def _size_field(gmsh, exprs: list[str]) -> None:
         gmsh.option.setNumber(opt, 0)
 
 
-def _initialize_gmsh(gmsh) -> None:
-    """``gmsh.initialize`` that leaves Ctrl-C to Python. gmsh ≥ 4.9 sets SIGINT to its default
-    action (the process dies at once, no clean stop), and 4.15's ``finalize`` does not restore
-    Python's handler (in the wheel route a later Ctrl-C, or a test's own SIGINT, killed the
-    test process); 4.8 (Debian 12) does not touch SIGINT and has no ``interruptible``."""
-    import inspect
+@contextlib.contextmanager
+def python_keeps_ctrl_c():
+    """gmsh takes Ctrl-C over and does not always give it back: 4.8 (Debian 12) sets SIGINT
+    to its default action when imported (``finalize`` puts back the handler of import time,
+    and ranks other than 0 never finalize), 4.15 (the wheels) when initialised, without
+    putting it back. A Ctrl-C then killed the process at once (in the wheel route, a test's
+    own SIGINT killed the test process). The handler from before is restored after meshing,
+    on every rank (main thread only; a handler installed by C code cannot be restored)."""
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGINT) if main else None
+    try:
+        yield
+    finally:
+        if before is not None:
+            signal.signal(signal.SIGINT, before)
 
+
+def _initialize_gmsh(gmsh) -> None:
+    """``gmsh.initialize`` without its own Ctrl-C handling where gmsh has the option (≥ 4.9):
+    a Ctrl-C while meshing then raises KeyboardInterrupt when gmsh returns."""
     if "interruptible" in inspect.signature(gmsh.initialize).parameters:
         gmsh.initialize(interruptible=False)
     else:
@@ -284,6 +301,11 @@ def _initialize_gmsh(gmsh) -> None:
 
 def _build(comm, builder, scale, ext, h) -> CellMesh:
     """Run ``builder`` on rank 0 (it adds the OCC model and the size field), mesh, distribute."""
+    with python_keeps_ctrl_c():
+        return _build_mesh(comm, builder, scale, ext, h)
+
+
+def _build_mesh(comm, builder, scale, ext, h) -> CellMesh:
     import time
 
     import gmsh
@@ -309,7 +331,7 @@ def _build(comm, builder, scale, ext, h) -> CellMesh:
             gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay
             gmsh.model.mesh.generate(3)
             gmsh.model.mesh.optimize("")
-        except Exception:
+        except BaseException:  # Ctrl-C included: gmsh is not left initialised
             gmsh.finalize()
             raise
     present = comm.bcast(present, root=0)

@@ -235,7 +235,10 @@ def provenance() -> dict[str, Any]:
     except Exception:  # pragma: no cover
         out["petsc"] = "unknown"
     try:
-        import gmsh
+        from stokes_cell.geometry import python_keeps_ctrl_c
+
+        with python_keeps_ctrl_c():  # Debian's gmsh takes SIGINT over on import
+            import gmsh
 
         out["gmsh"] = getattr(gmsh, "__version__", None) or gmsh.GMSH_API_VERSION
     except Exception:  # pragma: no cover

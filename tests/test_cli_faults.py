@@ -9,6 +9,7 @@ process does not block the next start.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -400,8 +401,9 @@ def test_a_stop_request_swallowed_where_it_landed_still_stops_the_run(tmp_path):
 
 
 def test_stop_requests_flag_first_and_raise_on_a_later_repeat(monkeypatch):
-    """(Ctrl-C at the default disposition first: an earlier test may have left it at SIG_DFL,
-    as gmsh.initialize does, or the suite may run with it ignored.)"""
+    """The first Ctrl-C/SIGTERM only sets the flag, a duplicate at once too, a later repeat
+    raises; the handler from before is put back. (Ctrl-C is set to the default action first:
+    the suite may run with it ignored.)"""
     from porenet import runner
 
     old = signal.signal(signal.SIGINT, signal.SIG_DFL)  # a handler stop_requests replaces
@@ -412,6 +414,7 @@ def test_stop_requests_flag_first_and_raise_on_a_later_repeat(monkeypatch):
 
 
 def _flag_then_raise(runner, monkeypatch) -> None:
+    monkeypatch.setattr(runner, "REPEAT_STOPS_AT_ONCE", 1e9)  # every repeat is "at once"
     with runner.stop_requests() as request:
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.01)
@@ -437,6 +440,53 @@ def test_stop_requests_leave_an_ignored_ctrl_c_ignored():
             assert not request.pending
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+def test_a_stop_request_after_the_last_steps_check_still_stops_the_run(tmp_path, monkeypatch):
+    """SIGTERM that lands after the last step's check (here in the steady-state test that
+    ends the loop) makes the run "interrupted", not a finished one: a sweep then stops."""
+    from porenet import runner, simulation
+    from porenet.params import SimulationConfig
+
+    steady = simulation.Simulation.is_steady
+
+    def is_steady_with_sigterm(self):
+        if self.state.step == self.config.run.max_steps:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)
+        return steady.fget(self)
+
+    monkeypatch.setattr(simulation.Simulation, "is_steady", property(is_steady_with_sigterm))
+    cfg = SimulationConfig().with_overrides(
+        {"network.nx": 8, "network.ny": 8, "run.max_steps": 7, "run.checkpoint_every": 4}
+    )
+    summary = runner.start_run(cfg, tmp_path / "r")
+    assert summary["status"] == "interrupted" and summary["steps"] == 7
+
+
+def test_an_ignored_ctrl_c_does_not_stop_a_run_while_files_are_written(tmp_path):
+    """With Ctrl-C ignored, a SIGINT during a checkpoint is ignored too (the held-back
+    signals of file writes used to catch it and stop the run)."""
+    from porenet import runner
+    from porenet.params import SimulationConfig
+
+    real = runner.write_checkpoint
+
+    def checkpoint_with_ctrl_c(sim, out):
+        os.kill(os.getpid(), signal.SIGINT)
+        real(sim, out)
+
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        runner.write_checkpoint = checkpoint_with_ctrl_c
+        cfg = SimulationConfig().with_overrides(
+            {"network.nx": 8, "network.ny": 8, "run.max_steps": 9, "run.checkpoint_every": 4}
+        )
+        summary = runner.start_run(cfg, tmp_path / "r")
+    finally:
+        runner.write_checkpoint = real
+        signal.signal(signal.SIGINT, old)
+    assert summary["status"] == "step cap" and summary["steps"] == 9
 
 
 def test_ctrl_c_during_start_up_leaves_a_resumable_folder(tmp_path, monkeypatch, capsys):
@@ -587,7 +637,17 @@ def test_checkpoints_without_a_stored_config_are_checked_by_geometry_and_seed(
     assert key in one_error_line(capsys.readouterr().err)
 
 
-def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path):
+@pytest.mark.parametrize(
+    "how",
+    [
+        pytest.param((signal.SIGINT, signal.SIG_DFL, True), id="ctrl-c to the group"),
+        # a sweep started by a script in the background has Ctrl-C ignored: SIGTERM to the
+        # parent alone must still stop the workers (it once killed only the parent, and the
+        # workers, sent SIGINT, which they ignore, went on computing)
+        pytest.param((signal.SIGTERM, signal.SIG_IGN, False), id="sigterm to the parent"),
+    ],
+)
+def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path, how):
     """Ctrl-C (SIGINT to the whole process group) during `porenet sweep --jobs 2`: the two
     running runs end interrupted and the runs waiting in the workers' queue never start (they
     used to start after the interrupt and keep the workers computing).
@@ -598,23 +658,31 @@ def test_an_interrupted_parallel_sweep_starts_no_queued_run(tmp_path):
     interrupt (the third folder this test once found in CI). A steady-state window longer
     than the step cap does: the measure stays undefined.
 
-    The sweep starts with Ctrl-C at its default disposition: a test suite launched in the
-    background (``nohup … &``) inherits SIGINT ignored, and a process that starts so rightly
-    keeps ignoring it (only the workers' deferred-signal blocks would then see the signal)."""
+    The sweep starts with Ctrl-C set explicitly (a test suite launched in the background by
+    a script inherits SIGINT ignored, and a process that starts so rightly keeps ignoring
+    it)."""
+    sig, sigint, to_group = how
     out = tmp_path / "s"
     proc = _cli(
         "sweep", "--grains", "8", "--set", "run.checkpoint_every=5", "--set",
         "run.steady_window=1000000", "--porosity", "0.6,0.65,0.7", "--realizations", "2",
         "--jobs", "2", "--max-steps", "100000", "--out", str(out), start_new_session=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, sigint),
     )  # fmt: skip
-    t0 = time.monotonic()
-    while len(list(out.glob("*/seed_*/checkpoint.npz"))) < 2:
-        assert time.monotonic() - t0 < 120, "the two first runs never checkpointed"
-        time.sleep(0.05)
-    time.sleep(1.0)  # both are stepping
-    os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    try:
+        t0 = time.monotonic()
+        while len(list(out.glob("*/seed_*/checkpoint.npz"))) < 2:
+            assert time.monotonic() - t0 < 120, "the two first runs never checkpointed"
+            time.sleep(0.05)
+        time.sleep(1.0)  # both are stepping
+        if to_group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # no sweep left computing if the test fails
     assert proc.returncode == 130, err
     folders = sorted(out.glob("*/seed_*"))
     assert len(folders) == 2, [str(f) for f in folders]
@@ -634,14 +702,19 @@ def test_an_interrupted_serial_sweep_starts_no_further_run(tmp_path):
         "--max-steps", "100000", "--out", str(out), start_new_session=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
-    _wait_for(next_checkpoint := out / "phi_0.600" / "seed_0001" / "checkpoint.npz", 120)
-    first = next_checkpoint.stat().st_mtime_ns
-    t0 = time.monotonic()
-    while next_checkpoint.stat().st_mtime_ns == first:  # the run is stepping
-        assert time.monotonic() - t0 < 120, "the run wrote no second checkpoint"
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    checkpoint = out / "phi_0.600" / "seed_0001" / "checkpoint.npz"
+    try:
+        _wait_for(checkpoint, 120)
+        first = checkpoint.stat().st_mtime_ns
+        t0 = time.monotonic()
+        while checkpoint.stat().st_mtime_ns == first:  # the run is stepping
+            assert time.monotonic() - t0 < 120, "the run wrote no second checkpoint"
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # no sweep left computing if the test fails
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     folders = sorted(out.glob("*/seed_*"))
