@@ -161,7 +161,8 @@ def start_run(config: SimulationConfig, out: str | Path, progress: Progress | No
     check_resources(config)
     config = _absolute_curve(config)
     curve = curve_for(config)
-    sim = Simulation(config, curve=curve)  # validates everything before anything is written
+    # validates everything before anything is written
+    sim = _honouring_stops(lambda: Simulation(config, curve=curve))
     created = [p for p in (out, *out.parents) if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -246,7 +247,7 @@ def resume_run(
         )
         curve = curve_for(loaded)
         changed = _curve_change(out, prov, curve, allow_changed_curve)
-        sim = Simulation.from_checkpoint(loaded, arrays, curve=curve)
+        sim = _honouring_stops(lambda: Simulation.from_checkpoint(loaded, arrays, curve=curve))
         # verified: from here on the folder changes
         clean_orphans(out)
         with deferred_signals():
@@ -503,6 +504,16 @@ def stop_requests(start_petsc: bool = True) -> Iterator[StopRequest]:
         request.closing = True
         for s, h in before.items():
             signal.signal(s, signal.SIG_DFL if h is None else h)
+
+
+def _honouring_stops(make: Callable[[], Simulation]) -> Simulation:
+    """``make()`` (a simulation set up: kernels compile or load here on first use) under
+    :func:`stop_requests`; a request seen meanwhile raises KeyboardInterrupt once it is done."""
+    with stop_requests() as request:
+        sim = make()
+    if request.pending:
+        raise KeyboardInterrupt
+    return sim
 
 
 def _stopping_on_request(request: StopRequest, then: Callable[[Simulation, Any], None] | None):

@@ -489,6 +489,32 @@ def test_an_ignored_ctrl_c_does_not_stop_a_run_while_files_are_written(tmp_path)
     assert summary["status"] == "step cap" and summary["steps"] == 9
 
 
+def test_sigterm_while_the_simulation_is_set_up_stops_before_anything_is_written(
+    tmp_path, monkeypatch
+):
+    """SIGTERM while the network and the first flow solve are set up (kernels compiling, where
+    a raised KeyboardInterrupt can be dropped; here swallowed on purpose): start_run stops
+    once the set-up is done, and no folder is created."""
+    from porenet import runner
+    from porenet.params import SimulationConfig
+
+    real = runner.Simulation
+
+    def set_up_with_sigterm(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+        except KeyboardInterrupt:
+            pass
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "Simulation", set_up_with_sigterm)
+    cfg = SimulationConfig().with_overrides({"network.nx": 8, "network.ny": 8})
+    with pytest.raises(KeyboardInterrupt):
+        runner.start_run(cfg, tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+
+
 def test_ctrl_c_during_start_up_leaves_a_resumable_folder(tmp_path, monkeypatch, capsys):
     from porenet import runner
 
