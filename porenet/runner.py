@@ -477,9 +477,15 @@ def stop_requests(start_petsc: bool = True) -> Iterator[StopRequest]:
     compiling on first use) Python prints "Exception ignored" and drops it, and the run went
     on to the end (CI saw this). A repeat at least ``REPEAT_STOPS_AT_ONCE`` later raises at
     once, for a step that takes long (kernels compiling); if that raise is lost too, the flag
-    still stops the run at the step's end. PETSc replaces the SIGTERM handler when it starts,
-    so it is started first (``start_petsc``; a sweep's parent, which forks workers, must not),
-    and the handler from before PETSc is put back at the end. Main thread only."""
+    still stops the run at the step's end. Nested blocks share the outermost one's request
+    (a stop seen between a sweep's runs, or at a run's start-up, stops the sweep). PETSc
+    replaces the SIGTERM handler when it starts, so it is started first (``start_petsc``; a
+    sweep's parent, which forks workers, must not), and the handler from before PETSc is put
+    back at the end. Main thread only."""
+    outer = getattr(signal.getsignal(signal.SIGTERM), "stop_request", None)
+    if outer is not None:  # nested (a sweep's loop around a run): one request for both
+        yield outer
+        return
     request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
         yield request
@@ -492,6 +498,7 @@ def stop_requests(start_petsc: bool = True) -> Iterator[StopRequest]:
         elif now - request.at >= REPEAT_STOPS_AT_ONCE and not request.closing:
             raise KeyboardInterrupt
 
+    handler.stop_request = request
     signals = [s for s in (signal.SIGTERM, signal.SIGINT) if _handled(s)]
     before = {s: signal.getsignal(s) for s in signals}
     if start_petsc:
@@ -570,7 +577,10 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
     # the whole stop, final files included, inside stop_requests: a signal between the run
     # and the held-back writing of the final files does not kill the process
     with stop_requests() as request:
+        closing = request.closing  # (a request shared with a sweep's loop goes on after)
         try:
+            if request.pending:  # seen at start-up
+                raise KeyboardInterrupt
             if sim.is_steady:
                 status = "steady"
             else:
@@ -594,16 +604,20 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
                 progress.close()
         wall = time.perf_counter() - t0
         # checkpoint.npz is only ever written at multiples of checkpoint_every (see the module
-        # docstring); a further Ctrl-C (or SIGTERM) while the final files are written is held
-        # back
-        with contextlib.suppress(KeyboardInterrupt), deferred_signals():
-            summary = finish(
-                sim,
-                out,
-                status=status,
-                wall_time=wall,
-                steps_this_session=sim.state.step - start_step,
-            )
+        # docstring); a Ctrl-C (or SIGTERM) while the final files are written is held back and
+        # becomes the request
+        try:
+            with deferred_signals():
+                summary = finish(
+                    sim,
+                    out,
+                    status=status,
+                    wall_time=wall,
+                    steps_this_session=sim.state.step - start_step,
+                )
+        except KeyboardInterrupt:  # held back: the run is complete, but a sweep stops here
+            request.pending, request.at = True, time.monotonic()
+        request.closing = closing
     return summary
 
 

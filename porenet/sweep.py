@@ -21,7 +21,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
-from porenet.errors import InputError, require_int
+from porenet.errors import InputError, SolverError, require_int
 from porenet.io import check_output_dir, read_json, run_lock
 from porenet.params import MAX_INT, SimulationConfig, check_resources, load_config
 
@@ -202,17 +202,35 @@ class _WorkerStop:
     interrupted = False
 
 
+def _note_stop(signum, frame) -> None:
+    """A pool worker's handler between runs: only a flag (an exception raised in the pool's
+    worker loop kills the worker, and the pool is then broken)."""
+    _WorkerStop.interrupted = True
+
+
+def _worker_signals(sigint_ignored: bool) -> None:
+    """A pool worker notes Ctrl-C (unless the parent ignored it) and SIGTERM as a flag; a
+    run's own stop_requests takes both over while the run steps."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN if sigint_ignored else _note_stop)
+    signal.signal(signal.SIGTERM, _note_stop)
+
+
 def _run_task_args(args: tuple[SimulationConfig, SweepTask]) -> tuple[SweepTask, dict]:
+    from porenet.runner import stop_requests
+
     config, task = args
+    not_started = {"status": "not started", "folder": str(task.folder)}
     if _WorkerStop.interrupted:
-        return task, {"status": "not started", "folder": str(task.folder)}
-    try:
-        summary = run_task(config, task)
-    except KeyboardInterrupt:
-        _WorkerStop.interrupted = True
-        raise
-    if summary.get("status") == "interrupted":
-        _WorkerStop.interrupted = True
+        return task, not_started
+    with stop_requests() as request:
+        if _WorkerStop.interrupted:  # arrived before the block took the signals over
+            return task, not_started
+        try:
+            summary = run_task(config, task)
+        except KeyboardInterrupt:
+            summary = {"status": "interrupted", "folder": str(task.folder)}
+        if request.pending or summary.get("status") == "interrupted":
+            _WorkerStop.interrupted = True
     return task, summary
 
 
@@ -248,11 +266,7 @@ def run_sweep(
         check_stored_config(config, t)
         is_finished(t.folder)  # a damaged folder is reported now, not after hours of runs
     if comm is not None and comm.Get_size() > 1:
-        mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
-        parts = comm.allgather(mine)  # every rank gets here, interrupted or not
-        if any(stopped for _, stopped in parts):
-            raise KeyboardInterrupt
-        return [r for part, _ in parts for r in part]
+        return _on_ranks(comm, config, tasks)
     t0 = time.perf_counter()
     results: list[dict] = []
     done = 0
@@ -272,6 +286,33 @@ def run_sweep(
     if stopped:
         raise KeyboardInterrupt  # the sweep ends as Ctrl-C ends a command (exit code 130)
     return results
+
+
+def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[dict]:
+    """Rank r runs tasks r, r+size, …; every rank reaches the exchange of results, also when
+    its runs were stopped or refused, so no rank waits there for ever. A refused run on any
+    rank (an :class:`InputError` or another error) is raised on every rank, naming the rank;
+    a stop on any rank stops the sweep on every rank."""
+    error: BaseException | None = None
+    mine: tuple[list[dict], bool] = ([], False)
+    try:
+        mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
+    except Exception as exc:  # reported after the exchange
+        error = exc
+    # what a failed run says: (InputError, SolverError or another error, its message)
+    kind = next((c for c in (InputError, SolverError) if isinstance(error, c)), RuntimeError)
+    refusal = None if error is None else (kind.__name__, str(error))
+    parts = comm.allgather((mine, refusal))
+    if error is not None:
+        raise error
+    for rank, (_, other) in enumerate(parts):
+        if other is not None:
+            name, msg = other
+            kind = {"InputError": InputError, "SolverError": SolverError}.get(name, RuntimeError)
+            raise kind(f"MPI rank {rank}: {msg}")
+    if any(stopped for (_, stopped), _ in parts):
+        raise KeyboardInterrupt
+    return [r for (part, _), _ in parts for r in part]
 
 
 def _until_interrupted(
@@ -300,38 +341,23 @@ def _until_interrupted(
         return results, request.pending
 
 
-def _worker_signals(dispositions: dict) -> None:
-    """A pool worker starts with the parent's Ctrl-C disposition from before its wait loop
-    took the signals over, and SIGTERM raising KeyboardInterrupt outside runs (a run's own
-    stop_requests takes it over while the run steps)."""
-    for sig, h in dispositions.items():
-        signal.signal(sig, h)
-    signal.signal(signal.SIGTERM, _interrupt)
-
-
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report) -> None:
     """The tasks in a pool of ``jobs`` worker processes, ``report`` called in the parent as
     each ends. On Ctrl-C or SIGTERM to the parent nothing new starts and the running workers
-    get SIGTERM, which stops their runs cleanly ("interrupted", resumable)."""
+    get SIGTERM, which stops their runs cleanly ("interrupted", resumable). The parent only
+    waits and polls the stop flag, from before the pool starts to after it has shut down
+    (PETSc is not started here: the workers are forked from this process)."""
     from porenet.runner import stop_requests
 
-    sigint = {signal.SIGINT: signal.getsignal(signal.SIGINT)}
-    if sigint[signal.SIGINT] is None:
-        sigint = {}
-    with ProcessPoolExecutor(
-        max_workers=min(jobs, max(len(tasks), 1)),
-        initializer=_worker_signals,
-        initargs=(sigint,),
-    ) as pool:
-        futures = [pool.submit(_run_task_args, (config, t)) for t in tasks]
-        try:
-            # the parent only waits: it polls the flag (PETSc is not started here: the
-            # workers are forked from this process)
-            with stop_requests(start_petsc=False) as request:
+    sigint_ignored = signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    with stop_requests(start_petsc=False) as request:
+        with ProcessPoolExecutor(
+            max_workers=min(jobs, max(len(tasks), 1)),
+            initializer=_worker_signals,
+            initargs=(sigint_ignored,),
+        ) as pool:
+            futures = [pool.submit(_run_task_args, (config, t)) for t in tasks]
+            try:
                 waiting = set(futures)
                 while waiting:
                     ended, waiting = wait(waiting, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -339,16 +365,18 @@ def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report
                         report(*fut.result())
                     if request.pending:
                         raise KeyboardInterrupt
-        except BaseException as exc:
-            # a refused run or a stop: start nothing new; on a stop also stop the running
-            # workers cleanly
-            for fut in futures:
-                fut.cancel()
-            if isinstance(exc, KeyboardInterrupt):
-                for proc in list(getattr(pool, "_processes", {}).values()):
-                    with contextlib.suppress(OSError, ValueError, AttributeError):
-                        os.kill(proc.pid, signal.SIGTERM)
-            raise
+            except BaseException as exc:
+                # a refused run or a stop: start nothing new; on a stop also stop the running
+                # workers cleanly
+                for fut in futures:
+                    fut.cancel()
+                if isinstance(exc, KeyboardInterrupt):
+                    for proc in list(getattr(pool, "_processes", {}).values()):
+                        with contextlib.suppress(OSError, ValueError, AttributeError):
+                            os.kill(proc.pid, signal.SIGTERM)
+                raise
+    if request.pending:  # while the pool shut down, after the last run had ended
+        raise KeyboardInterrupt
 
 
 def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:

@@ -525,8 +525,14 @@ def test_ctrl_c_during_start_up_leaves_a_resumable_folder(tmp_path, monkeypatch,
         real(sim, out)
 
     monkeypatch.setattr(runner, "write_checkpoint", ctrl_c_then_write)
-    out = tmp_path / "r"
-    assert porenet_main(["run", *TINY, "--out", str(out), "--quiet"]) == 130
+    # Ctrl-C as in a terminal (the suite may run with it ignored, as from a script in the
+    # background, and then it rightly does nothing)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        out = tmp_path / "r"
+        assert porenet_main(["run", *TINY, "--out", str(out), "--quiet"]) == 130
+    finally:
+        signal.signal(signal.SIGINT, old)
     err = capsys.readouterr().err
     assert err.strip() == "interrupted" and "Traceback" not in err
     assert {"config.toml", "provenance.json", "checkpoint.npz"} <= {p.name for p in out.iterdir()}
@@ -746,3 +752,113 @@ def test_an_interrupted_serial_sweep_starts_no_further_run(tmp_path):
     folders = sorted(out.glob("*/seed_*"))
     assert [f.parent.name for f in folders] == ["phi_0.600"], [str(f) for f in folders]
     assert json.loads((folders[0] / "summary.json").read_text())["status"] == "interrupted"
+
+
+def _sweep_of_two(tmp_path):
+    from porenet.params import SimulationConfig
+    from porenet.sweep import tasks_for
+
+    cfg = SimulationConfig().with_overrides(
+        {"network.nx": 8, "network.ny": 8, "run.max_steps": 7, "run.checkpoint_every": 4}
+    )
+    return cfg, tasks_for(tmp_path / "s", [0.6, 0.65], 1)
+
+
+def test_nested_stop_requests_share_one_request():
+    from porenet import runner
+
+    with runner.stop_requests() as outer:
+        handler = signal.getsignal(signal.SIGTERM)
+        with runner.stop_requests() as inner:
+            assert inner is outer
+        assert signal.getsignal(signal.SIGTERM) is handler  # the inner block put nothing back
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)
+        assert outer.pending
+
+
+def test_a_stop_at_a_runs_set_up_in_a_serial_sweep_starts_no_further_run(tmp_path, monkeypatch):
+    """SIGTERM while a sweep's first run is set up (swallowed where it landed, as in a kernel
+    compiling): the run leaves nothing, the sweep stops, the second run never starts."""
+    from porenet import runner, sweep
+
+    real = runner.Simulation
+
+    def set_up_with_sigterm(*args, **kwargs):
+        with contextlib.suppress(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "Simulation", set_up_with_sigterm)
+    cfg, tasks = _sweep_of_two(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(cfg, tasks, jobs=1, stream=None)
+    assert not list((tmp_path / "s").glob("*/seed_*"))
+
+
+def test_a_stop_while_a_runs_final_files_are_written_stops_the_sweep(tmp_path, monkeypatch):
+    """SIGTERM while the first run's final files are written is held back: that run is
+    complete (step cap), and the sweep stops after it instead of starting the second."""
+    from porenet import runner, sweep
+
+    real = runner.finish
+
+    def finish_with_sigterm(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "finish", finish_with_sigterm)
+    cfg, tasks = _sweep_of_two(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(cfg, tasks, jobs=1, stream=None)
+    (folder,) = (tmp_path / "s").glob("*/seed_*")
+    assert json.loads((folder / "summary.json").read_text())["status"] == "step cap"
+
+
+class _TwoRanks:
+    """A stand-in for a two-rank communicator: the other rank's part of the exchange given."""
+
+    def __init__(self, other):
+        self.other, self.gathered = other, 0
+
+    def Get_rank(self):
+        return 0
+
+    def Get_size(self):
+        return 2
+
+    def allgather(self, mine):
+        self.gathered += 1
+        return [mine, self.other]
+
+
+def test_a_run_refused_on_another_mpi_rank_is_raised_on_every_rank(tmp_path, monkeypatch):
+    from porenet import sweep
+    from porenet.errors import InputError
+
+    monkeypatch.setattr(sweep, "_until_interrupted", lambda config, tasks: ([{"ok": 1}], False))
+    comm = _TwoRanks((([], False), ("InputError", "a refused run")))
+    with pytest.raises(InputError, match="MPI rank 1: a refused run"):
+        sweep._on_ranks(comm, *_sweep_of_two(tmp_path))
+    comm = _TwoRanks((([{"ok": 2}], True), None))  # stopped on the other rank
+    with pytest.raises(KeyboardInterrupt):
+        sweep._on_ranks(comm, *_sweep_of_two(tmp_path))
+    comm = _TwoRanks((([{"ok": 2}], False), None))
+    assert sweep._on_ranks(comm, *_sweep_of_two(tmp_path)) == [{"ok": 1}, {"ok": 2}]
+
+
+def test_a_run_refused_on_this_mpi_rank_still_reaches_the_exchange(tmp_path, monkeypatch):
+    """A rank whose run is refused takes part in the exchange before it raises (it used to
+    raise at once, and the other ranks waited there for ever)."""
+    from porenet import sweep
+    from porenet.errors import InputError
+
+    def refuse(config, tasks):
+        raise InputError("a refused run")
+
+    monkeypatch.setattr(sweep, "_until_interrupted", refuse)
+    comm = _TwoRanks((([], False), None))
+    with pytest.raises(InputError, match="^a refused run$"):
+        sweep._on_ranks(comm, *_sweep_of_two(tmp_path))
+    assert comm.gathered == 1
