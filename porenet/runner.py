@@ -482,8 +482,11 @@ def stop_requests(start_petsc: bool = True) -> Iterator[StopRequest]:
     replaces the SIGTERM handler when it starts, so it is started first (``start_petsc``; a
     sweep's parent, which forks workers, must not), and the handler from before PETSc is put
     back at the end. Main thread only."""
-    outer = getattr(signal.getsignal(signal.SIGTERM), "stop_request", None)
-    if outer is not None:  # nested (a sweep's loop around a run): one request for both
+    # nested (a sweep's loop around a run): one request for both; the outer block may have
+    # taken only one of the two signals (the other ignored)
+    handlers = (signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT))
+    outer = next((h.stop_request for h in handlers if hasattr(h, "stop_request")), None)
+    if outer is not None:
         yield outer
         return
     request = StopRequest()
@@ -616,7 +619,8 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
                     steps_this_session=sim.state.step - start_step,
                 )
         except KeyboardInterrupt:  # held back: the run is complete, but a sweep stops here
-            request.pending, request.at = True, time.monotonic()
+            if not request.pending:
+                request.pending, request.at = True, time.monotonic()
         request.closing = closing
     return summary
 

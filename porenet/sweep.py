@@ -192,46 +192,62 @@ def run_task(config: SimulationConfig, task: SweepTask) -> dict:
 
 
 class _WorkerStop:
-    """Whether this pool worker process has seen an interrupt (Ctrl-C or SIGTERM).
+    """Whether this pool worker process must start no further task: it has seen an interrupt
+    (Ctrl-C or SIGTERM) or had a run refused (``refusing``), or the parent has set ``halt``
+    (the sweep was stopped or a run was refused elsewhere).
 
     The pool hands a worker its next task before the current one ends (tasks wait in its call
-    queue, where the parent can no longer cancel them): a worker whose run was interrupted
-    must not start them, or it keeps computing after the sweep was stopped. One flag per
-    worker process, never set in the parent."""
+    queue, where the parent can no longer cancel them): a worker must refuse them ("not
+    started"), or it keeps computing after the sweep ended. One flag per worker process, never
+    set in the parent; ``halt`` is shared with the parent."""
 
-    interrupted = False
+    refusing = False
+    halt = None  # a multiprocessing Event, set by the parent
 
 
 def _note_stop(signum, frame) -> None:
     """A pool worker's handler between runs: only a flag (an exception raised in the pool's
     worker loop kills the worker, and the pool is then broken)."""
-    _WorkerStop.interrupted = True
+    _WorkerStop.refusing = True
 
 
-def _worker_signals(sigint_ignored: bool) -> None:
+def _worker_signals(sigint_ignored: bool, halt=None) -> None:
     """A pool worker notes Ctrl-C (unless the parent ignored it) and SIGTERM as a flag; a
     run's own stop_requests takes both over while the run steps."""
     signal.signal(signal.SIGINT, signal.SIG_IGN if sigint_ignored else _note_stop)
     signal.signal(signal.SIGTERM, _note_stop)
+    _WorkerStop.halt = halt
+
+
+def _halted() -> bool:
+    return _WorkerStop.refusing or (_WorkerStop.halt is not None and _WorkerStop.halt.is_set())
 
 
 def _run_task_args(args: tuple[SimulationConfig, SweepTask]) -> tuple[SweepTask, dict]:
     from porenet.runner import stop_requests
 
     config, task = args
-    not_started = {"status": "not started", "folder": str(task.folder)}
-    if _WorkerStop.interrupted:
-        return task, not_started
-    with stop_requests() as request:
-        if _WorkerStop.interrupted:  # arrived before the block took the signals over
-            return task, not_started
-        try:
-            summary = run_task(config, task)
-        except KeyboardInterrupt:
-            summary = {"status": "interrupted", "folder": str(task.folder)}
-        if request.pending or summary.get("status") == "interrupted":
-            _WorkerStop.interrupted = True
+    summary = {"status": "not started", "folder": str(task.folder)}
+    if _halted():
+        return task, summary
+    request = None
+    try:
+        with stop_requests() as request:
+            if not _halted():  # (a stop before the block took the signals over is noted)
+                summary = run_task(config, task)
+    except KeyboardInterrupt:
+        summary = {"status": "interrupted", "folder": str(task.folder)}
+    except BaseException:  # a refused run: this worker starts nothing before the parent knows
+        _WorkerStop.refusing = True
+        raise
+    # request read after the block: a stop until the handlers went back counts
+    if summary.get("status") == "interrupted" or (request is not None and request.pending):
+        _WorkerStop.refusing = True
     return task, summary
+
+
+#: what a sweep's run reports when a stop (Ctrl-C, SIGTERM) ended or prevented it
+STOPPED = ("interrupted", "not started")
 
 
 def run_sweep(
@@ -282,7 +298,8 @@ def run_sweep(
         stopped = _until_interrupted(config, tasks, report)[1]
     else:
         _in_pool(config, tasks, jobs, report)  # raises KeyboardInterrupt when stopped
-        stopped = any(r.get("status") == "interrupted" for r in results)  # a worker's own
+        # a stop that only one worker saw (sent to it alone)
+        stopped = any(r.get("status") in STOPPED for r in results)
     if stopped:
         raise KeyboardInterrupt  # the sweep ends as Ctrl-C ends a command (exit code 130)
     return results
@@ -292,17 +309,24 @@ def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[di
     """Rank r runs tasks r, r+size, …; every rank reaches the exchange of results, also when
     its runs were stopped or refused, so no rank waits there for ever. A refused run on any
     rank (an :class:`InputError` or another error) is raised on every rank, naming the rank;
-    a stop on any rank stops the sweep on every rank."""
+    a stop on any rank stops the sweep on every rank. A rank that has done its share waits in
+    the exchange with its stop handlers in place (a SIGTERM to every rank, as a batch system
+    sends, would otherwise kill it, and mpirun the rest)."""
+    from porenet.runner import stop_requests
+
     error: BaseException | None = None
     mine: tuple[list[dict], bool] = ([], False)
-    try:
-        mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
-    except Exception as exc:  # reported after the exchange
-        error = exc
-    # what a failed run says: (InputError, SolverError or another error, its message)
-    kind = next((c for c in (InputError, SolverError) if isinstance(error, c)), RuntimeError)
-    refusal = None if error is None else (kind.__name__, str(error))
-    parts = comm.allgather((mine, refusal))
+    with stop_requests() as request:
+        try:
+            mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
+        except KeyboardInterrupt:  # a repeated stop raised at once
+            mine = ([], True)
+        except Exception as exc:  # reported after the exchange
+            error = exc
+        # what a failed run says: (InputError, SolverError or another error, its message)
+        kind = next((c for c in (InputError, SolverError) if isinstance(error, c)), RuntimeError)
+        refusal = None if error is None else (kind.__name__, str(error))
+        parts = comm.allgather(((mine[0], mine[1] or request.pending), refusal))
     if error is not None:
         raise error
     for rank, (_, other) in enumerate(parts):
@@ -310,7 +334,7 @@ def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[di
             name, msg = other
             kind = {"InputError": InputError, "SolverError": SolverError}.get(name, RuntimeError)
             raise kind(f"MPI rank {rank}: {msg}")
-    if any(stopped for (_, stopped), _ in parts):
+    if request.pending or any(stopped for (_, stopped), _ in parts):
         raise KeyboardInterrupt
     return [r for (part, _), _ in parts for r in part]
 
@@ -338,23 +362,30 @@ def _until_interrupted(
                 report(t, summary)
             if summary.get("status") == "interrupted":
                 return results, True
-        return results, request.pending
+    return results, request.pending  # read after the block: a stop until then counts
 
 
 def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report) -> None:
     """The tasks in a pool of ``jobs`` worker processes, ``report`` called in the parent as
     each ends. On Ctrl-C or SIGTERM to the parent nothing new starts and the running workers
-    get SIGTERM, which stops their runs cleanly ("interrupted", resumable). The parent only
-    waits and polls the stop flag, from before the pool starts to after it has shut down
-    (PETSc is not started here: the workers are forked from this process)."""
+    get SIGTERM, which stops their runs cleanly ("interrupted", resumable). A refused run also
+    starts nothing new; the runs under way then end by themselves, unless a stop arrives
+    meanwhile. The parent only waits and polls the stop flag, from before the pool starts to
+    after it has shut down (PETSc is not started here: the workers are forked from this
+    process)."""
+    import multiprocessing
+
     from porenet.runner import stop_requests
 
     sigint_ignored = signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    context = multiprocessing.get_context()
+    halt = context.Event()
     with stop_requests(start_petsc=False) as request:
         with ProcessPoolExecutor(
             max_workers=min(jobs, max(len(tasks), 1)),
+            mp_context=context,
             initializer=_worker_signals,
-            initargs=(sigint_ignored,),
+            initargs=(sigint_ignored, halt),
         ) as pool:
             futures = [pool.submit(_run_task_args, (config, t)) for t in tasks]
             try:
@@ -366,17 +397,27 @@ def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report
                     if request.pending:
                         raise KeyboardInterrupt
             except BaseException as exc:
-                # a refused run or a stop: start nothing new; on a stop also stop the running
-                # workers cleanly
+                halt.set()  # the workers refuse the tasks queued to them
                 for fut in futures:
                     fut.cancel()
-                if isinstance(exc, KeyboardInterrupt):
-                    for proc in list(getattr(pool, "_processes", {}).values()):
-                        with contextlib.suppress(OSError, ValueError, AttributeError):
-                            os.kill(proc.pid, signal.SIGTERM)
+                _wait_for_workers(pool, futures, request, stop=isinstance(exc, KeyboardInterrupt))
                 raise
     if request.pending:  # while the pool shut down, after the last run had ended
         raise KeyboardInterrupt
+
+
+def _wait_for_workers(pool, futures, request, stop: bool) -> None:
+    """Wait until the runs under way have ended; send the workers SIGTERM (once) on a stop,
+    or when one arrives while waiting."""
+    sent = False
+    waiting = {f for f in futures if not f.done()}
+    while waiting:
+        if (stop or request.pending) and not sent:
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    os.kill(proc.pid, signal.SIGTERM)
+            sent = True
+        _, waiting = wait(waiting, timeout=0.2)
 
 
 def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:

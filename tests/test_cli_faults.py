@@ -862,3 +862,116 @@ def test_a_run_refused_on_this_mpi_rank_still_reaches_the_exchange(tmp_path, mon
     with pytest.raises(InputError, match="^a refused run$"):
         sweep._on_ranks(comm, *_sweep_of_two(tmp_path))
     assert comm.gathered == 1
+
+
+def test_an_idle_pool_worker_notes_a_stop_and_starts_no_task(tmp_path, monkeypatch):
+    """Between runs a worker's SIGTERM or Ctrl-C only sets its flag (a KeyboardInterrupt in
+    the pool's worker loop killed the worker and broke the pool); its next task is refused."""
+    from porenet import sweep
+
+    monkeypatch.setattr(sweep._WorkerStop, "refusing", False)
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sweep._worker_signals(sigint_ignored=True)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # ignored stays ignored
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)
+        assert sweep._WorkerStop.refusing
+        cfg, (task, _) = _sweep_of_two(tmp_path)
+        assert sweep._run_task_args((cfg, task))[1]["status"] == "not started"
+        assert not task.folder.exists()
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+
+def test_nested_stop_requests_share_one_request_when_sigterm_is_ignored():
+    from porenet import runner
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with runner.stop_requests() as outer:
+            with runner.stop_requests() as inner:
+                assert inner is outer
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)
+            assert outer.pending
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+
+def test_an_mpi_rank_waits_in_the_exchange_with_its_stop_handlers_in_place(tmp_path, monkeypatch):
+    """A rank that has done its share waits in the exchange for the others; a SIGTERM to every
+    rank then (a batch system's) must only set the flag, not kill it."""
+    from porenet import sweep
+
+    class Exchange(_TwoRanks):
+        def allgather(self, mine):
+            self.handler = signal.getsignal(signal.SIGTERM)
+            return super().allgather(mine)
+
+    monkeypatch.setattr(sweep, "_until_interrupted", lambda config, tasks: ([], False))
+    comm = Exchange((([], False), None))
+    assert sweep._on_ranks(comm, *_sweep_of_two(tmp_path)) == []
+    assert hasattr(comm.handler, "stop_request")
+
+
+POOL_WITH_A_REFUSED_RUN = """
+import os, signal, sys, time
+from pathlib import Path
+from porenet import sweep
+from porenet.errors import InputError
+from porenet.runner import stop_requests
+
+log = Path(sys.argv[1])
+
+def run_task(config, task):  # a stand-in: seed 1 is refused once seed 2 runs
+    with log.open("a") as f:
+        f.write(f"{task.seed}\\n")
+    if task.seed == 1:
+        while "2" not in log.read_text().split():
+            time.sleep(0.01)
+        (log.parent / "refused").touch()
+        raise InputError("refused")
+    seen = None
+    with stop_requests() as request:
+        for _ in range(600):  # 60 s, unless stopped
+            if seen is None and (log.parent / "refused").exists():
+                seen = time.monotonic()
+            if seen is not None and time.monotonic() - seen > 1.0:  # the parent waits for us
+                os.kill(os.getppid(), signal.SIGTERM)
+                seen = float("inf")
+            time.sleep(0.1)
+            if request.pending:
+                return {"status": "interrupted"}
+    return {"status": "step cap"}
+
+sweep.run_task = run_task
+tasks = [sweep.SweepTask(0.6, s, log.parent / f"t{s}") for s in range(1, 7)]
+t0 = time.monotonic()
+try:
+    sweep._in_pool(None, tasks, 2, lambda task, summary: None)
+except InputError as exc:
+    print(f"{exc} {time.monotonic() - t0:.1f}")
+"""
+
+
+def test_a_refused_run_in_a_pool_starts_no_queued_run_and_a_stop_still_reaches_the_workers(
+    tmp_path,
+):
+    """A run refused in `sweep --jobs 2`: the runs queued to the workers never start (they
+    used to, up to jobs + 1 of them), and a SIGTERM to the parent while the run under way
+    ends is forwarded to the workers (it used to wait for that run's end, hours)."""
+    log = tmp_path / "starts.log"
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_WITH_A_REFUSED_RUN)
+    done = subprocess.run(
+        [sys.executable, str(script), str(log)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    message, seconds = done.stdout.split()
+    assert message == "refused" and float(seconds) < 30, done.stdout
+    assert sorted(log.read_text().split()) == ["1", "2"]
