@@ -18,6 +18,7 @@ import signal
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -205,6 +206,13 @@ class _WorkerStop:
     halt = None  # a multiprocessing Event, set by the parent
 
 
+#: the parent's request to a pool worker to exit once it is idle (see _end_workers): its
+#: default action (the process ends) between tasks, ignored during one. A handler could not
+#: do it: the signal may be taken by another thread of the worker, and the main thread,
+#: waiting for its next task in a read, would never run the handler.
+EXIT_WHEN_IDLE = signal.SIGUSR1
+
+
 def _note_stop(signum, frame) -> None:
     """A pool worker's handler between runs: only a flag (an exception raised in the pool's
     worker loop kills the worker, and the pool is then broken)."""
@@ -213,9 +221,11 @@ def _note_stop(signum, frame) -> None:
 
 def _worker_signals(sigint_ignored: bool, halt=None) -> None:
     """A pool worker notes Ctrl-C (unless the parent ignored it) and SIGTERM as a flag; a
-    run's own stop_requests takes both over while the run steps."""
+    run's own stop_requests takes both over while the run steps. ``EXIT_WHEN_IDLE`` ends an
+    idle worker at once."""
     signal.signal(signal.SIGINT, signal.SIG_IGN if sigint_ignored else _note_stop)
     signal.signal(signal.SIGTERM, _note_stop)
+    signal.signal(EXIT_WHEN_IDLE, signal.SIG_DFL)
     _WorkerStop.halt = halt
 
 
@@ -224,9 +234,16 @@ def _halted() -> bool:
 
 
 def _run_task_args(args: tuple[SimulationConfig, SweepTask]) -> tuple[SweepTask, dict]:
+    signal.signal(EXIT_WHEN_IDLE, signal.SIG_IGN)
+    try:
+        return _run_in_worker(*args)
+    finally:
+        signal.signal(EXIT_WHEN_IDLE, signal.SIG_DFL)
+
+
+def _run_in_worker(config: SimulationConfig, task: SweepTask) -> tuple[SweepTask, dict]:
     from porenet.runner import stop_requests
 
-    config, task = args
     summary = {"status": "not started", "folder": str(task.folder)}
     if _halted():
         return task, summary
@@ -312,17 +329,20 @@ def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[di
     a stop on any rank stops the sweep on every rank. A rank that has done its share waits in
     the exchange with its stop handlers in place (a SIGTERM to every rank, as a batch system
     sends, would otherwise kill it, and mpirun the rest)."""
-    from porenet.runner import stop_requests
+    from porenet.runner import StopRequest, stop_requests
 
     error: BaseException | None = None
     mine: tuple[list[dict], bool] = ([], False)
-    with stop_requests() as request:
+    with contextlib.ExitStack() as block:
+        request = StopRequest()  # (in case the block's start fails: PETSc starts there)
         try:
+            request = block.enter_context(stop_requests())
             mine = _until_interrupted(config, tasks[comm.Get_rank() :: comm.Get_size()])
         except KeyboardInterrupt:  # a repeated stop raised at once
             mine = ([], True)
         except Exception as exc:  # reported after the exchange
             error = exc
+        request.closing = True  # from here a repeat only sets the flag: the exchange must run
         # what a failed run says: (InputError, SolverError or another error, its message)
         kind = next((c for c in (InputError, SolverError) if isinstance(error, c)), RuntimeError)
         refusal = None if error is None else (kind.__name__, str(error))
@@ -392,32 +412,59 @@ def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report
                 waiting = set(futures)
                 while waiting:
                     ended, waiting = wait(waiting, timeout=0.2, return_when=FIRST_COMPLETED)
+                    stopped = False
                     for fut in sorted(ended, key=futures.index):
-                        report(*fut.result())
-                    if request.pending:
+                        task, summary = fut.result()
+                        report(task, summary)
+                        stopped |= summary.get("status") in STOPPED  # a worker's own stop
+                    if request.pending or stopped:
                         raise KeyboardInterrupt
             except BaseException as exc:
                 halt.set()  # the workers refuse the tasks queued to them
                 for fut in futures:
                     fut.cancel()
-                _wait_for_workers(pool, futures, request, stop=isinstance(exc, KeyboardInterrupt))
+                workers = list((getattr(pool, "_processes", None) or {}).values())
+                stop = isinstance(exc, (KeyboardInterrupt, BrokenProcessPool))
+                _wait_for_runs(workers, futures, request, stop=stop)
+                if isinstance(exc, BrokenProcessPool) or getattr(pool, "_broken", False):
+                    _end_workers(workers)
                 raise
     if request.pending:  # while the pool shut down, after the last run had ended
         raise KeyboardInterrupt
 
 
-def _wait_for_workers(pool, futures, request, stop: bool) -> None:
+def _signal_workers(workers, sig: int) -> None:
+    for proc in workers:
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            if proc.is_alive():
+                os.kill(proc.pid, sig)
+
+
+def _wait_for_runs(workers, futures, request, stop: bool) -> None:
     """Wait until the runs under way have ended; send the workers SIGTERM (once) on a stop,
     or when one arrives while waiting."""
     sent = False
     waiting = {f for f in futures if not f.done()}
     while waiting:
         if (stop or request.pending) and not sent:
-            for proc in list(getattr(pool, "_processes", {}).values()):
-                with contextlib.suppress(OSError, ValueError, AttributeError):
-                    os.kill(proc.pid, signal.SIGTERM)
+            _signal_workers(workers, signal.SIGTERM)
             sent = True
         _, waiting = wait(waiting, timeout=0.2)
+
+
+def _end_workers(workers) -> None:
+    """After a worker died (a crash, the out-of-memory killer) the pool is broken: it sends no
+    more tasks or shutdown requests, and ends the other workers with SIGTERM, which here only
+    stops their runs (the pool then waits for them for ever; Python 3.12). So: stop their runs,
+    then ask each to exit once idle (``EXIT_WHEN_IDLE``), until all have."""
+    from multiprocessing.connection import wait as wait_for_exit
+
+    _signal_workers(workers, signal.SIGTERM)
+    alive = [p for p in workers if p.is_alive()]
+    while alive:
+        _signal_workers(alive, EXIT_WHEN_IDLE)
+        wait_for_exit([p.sentinel for p in alive], timeout=0.2)
+        alive = [p for p in alive if p.is_alive()]
 
 
 def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:

@@ -870,7 +870,7 @@ def test_an_idle_pool_worker_notes_a_stop_and_starts_no_task(tmp_path, monkeypat
     from porenet import sweep
 
     monkeypatch.setattr(sweep._WorkerStop, "refusing", False)
-    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
     try:
         sweep._worker_signals(sigint_ignored=True)
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # ignored stays ignored
@@ -975,3 +975,53 @@ def test_a_refused_run_in_a_pool_starts_no_queued_run_and_a_stop_still_reaches_t
     message, seconds = done.stdout.split()
     assert message == "refused" and float(seconds) < 30, done.stdout
     assert sorted(log.read_text().split()) == ["1", "2"]
+
+
+POOL_WITH_A_CRASHING_WORKER = """
+import os, signal, sys, time
+from pathlib import Path
+from concurrent.futures.process import BrokenProcessPool
+from porenet import sweep
+from porenet.runner import stop_requests
+
+log = Path(sys.argv[1])
+
+def run_task(config, task):  # a stand-in: seed 1 crashes once seed 2 runs; the others 60 s
+    with log.open("a") as f:
+        f.write(f"{os.getpid()}\\n")
+    if task.seed == 1:
+        while len(log.read_text().split()) < 2:
+            time.sleep(0.01)
+        os._exit(1)  # as a segmentation fault or the out-of-memory killer would
+    with stop_requests() as request:
+        for _ in range(600):
+            time.sleep(0.1)
+            if request.pending:
+                return {"status": "interrupted"}
+    return {"status": "step cap"}
+
+sweep.run_task = run_task
+tasks = [sweep.SweepTask(0.6, s, log.parent / f"t{s}") for s in range(1, 7)]
+t0 = time.monotonic()
+try:
+    sweep._in_pool(None, tasks, 2, lambda task, summary: None)
+except BrokenProcessPool:
+    print(f"{time.monotonic() - t0:.1f}")
+"""
+
+
+def test_a_crashed_pool_worker_ends_the_sweep_and_no_worker_is_left(tmp_path):
+    """A worker that dies (a crash, the out-of-memory killer) breaks the pool: the sweep ends
+    with that error, the other worker's run stops and the worker exits (with Python 3.12 the
+    pool used to wait for it for ever: its SIGTERM only stops runs)."""
+    log = tmp_path / "workers.log"
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_WITH_A_CRASHING_WORKER)
+    done = subprocess.run(
+        [sys.executable, str(script), str(log)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert float(done.stdout) < 30, done.stdout
+    for pid in {int(p) for p in log.read_text().split()}:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
