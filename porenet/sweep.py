@@ -12,6 +12,7 @@ write the same run.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
 import os
 import signal
@@ -203,7 +204,9 @@ class _WorkerStop:
     set in the parent; ``halt`` is shared with the parent."""
 
     refusing = False
-    halt = None  # a multiprocessing Event, set by the parent
+    # a shared flag without a lock (a worker killed while it held an Event's lock would
+    # block every other worker and the parent), set by the parent
+    halt = None
 
 
 #: the parent's request to a pool worker to exit once it is idle (see _end_workers): its
@@ -230,7 +233,7 @@ def _worker_signals(sigint_ignored: bool, halt=None) -> None:
 
 
 def _halted() -> bool:
-    return _WorkerStop.refusing or (_WorkerStop.halt is not None and _WorkerStop.halt.is_set())
+    return _WorkerStop.refusing or (_WorkerStop.halt is not None and bool(_WorkerStop.halt.value))
 
 
 def _run_task_args(args: tuple[SimulationConfig, SweepTask]) -> tuple[SweepTask, dict]:
@@ -342,7 +345,8 @@ def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[di
             mine = ([], True)
         except Exception as exc:  # reported after the exchange
             error = exc
-        request.closing = True  # from here a repeat only sets the flag: the exchange must run
+        finally:
+            request.closing = True  # from here a repeat only sets the flag: the exchange runs
         # what a failed run says: (InputError, SolverError or another error, its message)
         kind = next((c for c in (InputError, SolverError) if isinstance(error, c)), RuntimeError)
         refusal = None if error is None else (kind.__name__, str(error))
@@ -399,7 +403,7 @@ def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report
 
     sigint_ignored = signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     context = multiprocessing.get_context()
-    halt = context.Event()
+    halt = context.RawValue(ctypes.c_bool, False)
     with stop_requests(start_petsc=False) as request:
         with ProcessPoolExecutor(
             max_workers=min(jobs, max(len(tasks), 1)),
@@ -420,7 +424,7 @@ def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report
                     if request.pending or stopped:
                         raise KeyboardInterrupt
             except BaseException as exc:
-                halt.set()  # the workers refuse the tasks queued to them
+                halt.value = True  # the workers refuse the tasks queued to them
                 for fut in futures:
                     fut.cancel()
                 workers = list((getattr(pool, "_processes", None) or {}).values())
@@ -436,7 +440,7 @@ def _in_pool(config: SimulationConfig, tasks: list[SweepTask], jobs: int, report
 def _signal_workers(workers, sig: int) -> None:
     for proc in workers:
         with contextlib.suppress(OSError, ValueError, AttributeError):
-            if proc.is_alive():
+            if proc.exitcode is None:  # (not reaped yet: the pid is still this worker's)
                 os.kill(proc.pid, sig)
 
 
@@ -460,11 +464,11 @@ def _end_workers(workers) -> None:
     from multiprocessing.connection import wait as wait_for_exit
 
     _signal_workers(workers, signal.SIGTERM)
-    alive = [p for p in workers if p.is_alive()]
-    while alive:
+    alive = list(workers)
+    while alive:  # a worker has exited when its sentinel is ready (whoever reaped it)
         _signal_workers(alive, EXIT_WHEN_IDLE)
-        wait_for_exit([p.sentinel for p in alive], timeout=0.2)
-        alive = [p for p in alive if p.is_alive()]
+        ended = wait_for_exit([p.sentinel for p in alive], timeout=0.2)
+        alive = [p for p in alive if p.sentinel not in ended]
 
 
 def _status(stream, done: int, total: int, t0: float, task: SweepTask) -> None:
