@@ -919,43 +919,77 @@ def test_an_mpi_rank_waits_in_the_exchange_with_its_stop_handlers_in_place(tmp_p
     assert hasattr(comm.handler, "stop_request")
 
 
-POOL_WITH_A_REFUSED_RUN = """
+POOL_SCRIPT = """
 import os, signal, sys, time
 from pathlib import Path
+from concurrent.futures.process import BrokenProcessPool
 from porenet import sweep
 from porenet.errors import InputError
 from porenet.runner import stop_requests
 
 log = Path(sys.argv[1])
 
-def run_task(config, task):  # a stand-in: seed 1 is refused once seed 2 runs
+def log_start(task):
     with log.open("a") as f:
-        f.write(f"{task.seed}\\n")
-    if task.seed == 1:
-        while "2" not in log.read_text().split():
-            time.sleep(0.01)
-        (log.parent / "refused").touch()
-        raise InputError("refused")
-    seen = None
+        f.write(f"{task.seed} {os.getpid()}\\n")
+
+def started():
+    return [line.split() for line in log.read_text().splitlines()]
+
+def run_until_stopped(each_tenth_of_a_second=lambda: None):  # 60 s, unless stopped
     with stop_requests() as request:
-        for _ in range(600):  # 60 s, unless stopped
-            if seen is None and (log.parent / "refused").exists():
-                seen = time.monotonic()
-            if seen is not None and time.monotonic() - seen > 1.0:  # the parent waits for us
-                os.kill(os.getppid(), signal.SIGTERM)
-                seen = float("inf")
+        for _ in range(600):
+            each_tenth_of_a_second()
             time.sleep(0.1)
             if request.pending:
                 return {"status": "interrupted"}
     return {"status": "step cap"}
+
+RUN_TASK
 
 sweep.run_task = run_task
 tasks = [sweep.SweepTask(0.6, s, log.parent / f"t{s}") for s in range(1, 7)]
 t0 = time.monotonic()
 try:
     sweep._in_pool(None, tasks, 2, lambda task, summary: None)
-except InputError as exc:
-    print(f"{exc} {time.monotonic() - t0:.1f}")
+except EXPECTED as exc:
+    print(f"{time.monotonic() - t0:.1f} {exc}")
+"""
+
+
+def _pool_with_stand_in_runs(tmp_path, run_task: str, expected: str):
+    """A pool of two workers (``_in_pool``) over six tasks whose run is the stand-in
+    ``run_task`` (source text), in a process of its own: the seconds until ``expected`` was
+    raised, its message, and the (seed, pid) of every task that started."""
+    log = tmp_path / "starts.log"
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT.replace("RUN_TASK", run_task).replace("EXPECTED", expected))
+    done = subprocess.run(
+        [sys.executable, str(script), str(log)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0 and done.stdout, done.stderr
+    seconds, message = done.stdout.strip().split(" ", 1)
+    return float(seconds), message, [line.split() for line in log.read_text().splitlines()]
+
+
+REFUSED_ONCE_THE_OTHER_RUNS = """
+def run_task(config, task):  # seed 1 is refused once seed 2 runs
+    log_start(task)
+    if task.seed == 1:
+        while len(started()) < 2:
+            time.sleep(0.01)
+        (log.parent / "refused").touch()
+        raise InputError("refused")
+    seen = []
+
+    def stop_the_parent_a_second_after_the_refusal():  # the parent then waits for this run
+        if not seen and (log.parent / "refused").exists():
+            seen.append(time.monotonic())
+        if len(seen) == 1 and time.monotonic() - seen[0] > 1.0:
+            os.kill(os.getppid(), signal.SIGTERM)
+            seen.append(None)
+
+    return run_until_stopped(stop_the_parent_a_second_after_the_refusal)
 """
 
 
@@ -965,48 +999,21 @@ def test_a_refused_run_in_a_pool_starts_no_queued_run_and_a_stop_still_reaches_t
     """A run refused in `sweep --jobs 2`: the runs queued to the workers never start (they
     used to, up to jobs + 1 of them), and a SIGTERM to the parent while the run under way
     ends is forwarded to the workers (it used to wait for that run's end, hours)."""
-    log = tmp_path / "starts.log"
-    script = tmp_path / "pool.py"
-    script.write_text(POOL_WITH_A_REFUSED_RUN)
-    done = subprocess.run(
-        [sys.executable, str(script), str(log)], capture_output=True, text=True, timeout=120
+    seconds, message, starts = _pool_with_stand_in_runs(
+        tmp_path, REFUSED_ONCE_THE_OTHER_RUNS, "InputError"
     )
-    assert done.returncode == 0, done.stderr
-    message, seconds = done.stdout.split()
-    assert message == "refused" and float(seconds) < 30, done.stdout
-    assert sorted(log.read_text().split()) == ["1", "2"]
+    assert message == "refused" and seconds < 30
+    assert sorted(seed for seed, _ in starts) == ["1", "2"]
 
 
-POOL_WITH_A_CRASHING_WORKER = """
-import os, signal, sys, time
-from pathlib import Path
-from concurrent.futures.process import BrokenProcessPool
-from porenet import sweep
-from porenet.runner import stop_requests
-
-log = Path(sys.argv[1])
-
-def run_task(config, task):  # a stand-in: seed 1 crashes once seed 2 runs; the others 60 s
-    with log.open("a") as f:
-        f.write(f"{os.getpid()}\\n")
+CRASHES_ONCE_THE_OTHER_RUNS = """
+def run_task(config, task):  # seed 1 crashes once seed 2 runs
+    log_start(task)
     if task.seed == 1:
-        while len(log.read_text().split()) < 2:
+        while len(started()) < 2:
             time.sleep(0.01)
         os._exit(1)  # as a segmentation fault or the out-of-memory killer would
-    with stop_requests() as request:
-        for _ in range(600):
-            time.sleep(0.1)
-            if request.pending:
-                return {"status": "interrupted"}
-    return {"status": "step cap"}
-
-sweep.run_task = run_task
-tasks = [sweep.SweepTask(0.6, s, log.parent / f"t{s}") for s in range(1, 7)]
-t0 = time.monotonic()
-try:
-    sweep._in_pool(None, tasks, 2, lambda task, summary: None)
-except BrokenProcessPool:
-    print(f"{time.monotonic() - t0:.1f}")
+    return run_until_stopped()
 """
 
 
@@ -1014,14 +1021,10 @@ def test_a_crashed_pool_worker_ends_the_sweep_and_no_worker_is_left(tmp_path):
     """A worker that dies (a crash, the out-of-memory killer) breaks the pool: the sweep ends
     with that error, the other worker's run stops and the worker exits (with Python 3.12 the
     pool used to wait for it for ever: its SIGTERM only stops runs)."""
-    log = tmp_path / "workers.log"
-    script = tmp_path / "pool.py"
-    script.write_text(POOL_WITH_A_CRASHING_WORKER)
-    done = subprocess.run(
-        [sys.executable, str(script), str(log)], capture_output=True, text=True, timeout=120
+    seconds, _, starts = _pool_with_stand_in_runs(
+        tmp_path, CRASHES_ONCE_THE_OTHER_RUNS, "BrokenProcessPool"
     )
-    assert done.returncode == 0, done.stderr
-    assert float(done.stdout) < 30, done.stdout
-    for pid in {int(p) for p in log.read_text().split()}:
+    assert seconds < 30
+    for pid in {int(pid) for _, pid in starts}:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
