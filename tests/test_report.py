@@ -95,6 +95,8 @@ def test_tiny_report_end_to_end(tmp_path):
     assert span["busy_s"] <= span["run_s"] + slack
     assert span["main"]["runs"] == 3 * 2 and 0.0 < span["main"]["busy_s"] <= span["busy_s"]
     assert f"Computing its {span['runs']} runs" in text and "min wall time" in text
+    # this invocation computed every run (the folders were empty)
+    assert span["computed"] == span["runs"] and f"computed all {span['runs']} runs" in text
     parts = numbers["run_time_by_part"]  # main and the eight sensitivity cases
     assert len(parts) == 9 and sum(r["runs"] for r in parts) == span["runs"]
     assert abs(sum(r["run_s"] for r in parts) - span["run_s"]) <= slack
@@ -153,6 +155,9 @@ def test_tiny_report_end_to_end(tmp_path):
     again = json.loads((tmp_path / "docs" / "numbers.json").read_text())
     assert again["sensitivity_not_run"] == ["`pressure_x10` at φ = 0.71"]
     assert "`pressure_x10` at φ = 0.71" in index.read_text()
+    # and it computed none of them: the page says it reused them all
+    assert again["run_makespan"]["computed"] == 0
+    assert f"reusing all {again['run_makespan']['runs']} finished runs" in index.read_text()
     assert again["fit"] == numbers["fit"] and again["kappa"] == numbers["kappa"]
     shutil.rmtree(tmp_path / "runs" / "main" / "phi_0.570" / "seed_0002")
     with pytest.raises(InputError, match="main runs are not finished"):
@@ -230,6 +235,20 @@ def test_the_paper_preset_is_the_papers_set_up_run_to_steady_state():
     assert cfg.run.max_steps >= 140000  # the paper's longest run
     assert p.sensitivity_porosities == (0.71, 0.80) and p.sensitivity_realizations == 2
     assert (cfg.grains.diameter, cfg.grains.density, cfg.fluid.viscosity) == (30e-6, 2750.0, 1e-3)
+
+
+def test_the_page_says_how_many_runs_the_invocation_computed_and_reused():
+    from verification.report import _invocation_sentence
+
+    assert _invocation_sentence(5440.4, 73, 73, "out/") == (
+        "this invocation took 5440 s wall time and computed all 73 runs"
+    )
+    assert _invocation_sentence(24.2, 0, 73, "out/") == (
+        "this invocation took 24 s wall time, reusing all 73 finished runs from `out/`"
+    )
+    assert "computed 8 of the runs and reused the other 65 finished ones from `out/`" in (
+        _invocation_sentence(600.0, 8, 73, "out/")
+    )
 
 
 def test_union_length_counts_overlaps_once():
