@@ -325,6 +325,10 @@ def run_sweep(
     return results
 
 
+#: the errors a refused run raises on every MPI rank as themselves (any other: RuntimeError)
+_RANK_ERRORS = {c.__name__: c for c in (InputError, SolverError)}
+
+
 def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[dict]:
     """Rank r runs tasks r, r+size, …; every rank reaches the exchange of results, also when
     its runs were stopped or refused, so no rank waits there for ever. A refused run on any
@@ -348,7 +352,7 @@ def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[di
         finally:
             request.closing = True  # from here a repeat only sets the flag: the exchange runs
         # what a failed run says: (InputError, SolverError or another error, its message)
-        kind = next((c for c in (InputError, SolverError) if isinstance(error, c)), RuntimeError)
+        kind = next((c for c in _RANK_ERRORS.values() if isinstance(error, c)), RuntimeError)
         refusal = None if error is None else (kind.__name__, str(error))
         parts = comm.allgather(((mine[0], mine[1] or request.pending), refusal))
     if error is not None:
@@ -356,7 +360,7 @@ def _on_ranks(comm, config: SimulationConfig, tasks: list[SweepTask]) -> list[di
     for rank, (_, other) in enumerate(parts):
         if other is not None:
             name, msg = other
-            kind = {"InputError": InputError, "SolverError": SolverError}.get(name, RuntimeError)
+            kind = _RANK_ERRORS.get(name, RuntimeError)
             raise kind(f"MPI rank {rank}: {msg}")
     if request.pending or any(stopped for (_, stopped), _ in parts):
         raise KeyboardInterrupt

@@ -560,16 +560,14 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
 
 def _invocation_sentence(wall: float, computed: int, runs: int, runs_dir: str) -> str:
     """What this invocation did: the runs it computed and the finished ones it reused."""
+    took = f"this invocation took {wall:.0f} s wall time"
     if computed >= runs:
-        return f"this invocation took {wall:.0f} s wall time and computed all {runs} runs"
+        return f"{took} and computed all {runs} runs"
     if computed == 0:
-        return (
-            f"this invocation took {wall:.0f} s wall time, reusing all {runs} finished runs "
-            f"from `{runs_dir}`"
-        )
+        return f"{took}, reusing all {runs} finished runs from `{runs_dir}`"
     return (
-        f"this invocation took {wall:.0f} s wall time, computed {computed} of the runs and "
-        f"reused the other {runs - computed} finished ones from `{runs_dir}`"
+        f"{took}, computed {computed} of the runs and reused the other {runs - computed} "
+        f"finished ones from `{runs_dir}`"
     )
 
 
@@ -1011,9 +1009,8 @@ def _markdown(r: ReportData) -> str:
     interior_peaks, fit, conf_pngs = r.interior_peaks, r.fit, r.conf_pngs
     delta_table, wall, run_wall, prov = r.delta_table, r.wall, r.run_wall, r.prov
     d = config.grains.diameter
-    span = r.makespan
     invocation = _invocation_sentence(
-        wall, span["computed"], span["runs"], f"out/report/{preset.name}/"
+        wall, r.makespan["computed"], r.makespan["runs"], f"out/report/{preset.name}/"
     )
     lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
     lines += [
