@@ -44,22 +44,25 @@ def _load(run_dir: str) -> simulation.Simulation:
 def capture(run_dir: str, steps: int, trace: str) -> None:
     sim = _load(run_dir)
     calls: list[dict[str, np.ndarray]] = []
-    real_rc, real_rv = simulation.resolve_contacts, simulation.remove_approach_velocity
+    # the slide rule (porenet.contacts._slide) looks the two projections up in porenet.contacts
+    real_rc, real_rv = contacts.resolve_contacts, contacts.remove_approach_velocity
 
     def rc(positions, dx, diameter, lx, y_bounds, **kw):
-        calls.append({"positions": positions.copy(), "dx": np.array(dx)})
+        calls.append(
+            {"positions": positions.copy(), "dx": np.array(dx), "y_bounds": np.array(y_bounds)}
+        )
         return real_rc(positions, dx, diameter, lx, y_bounds, **kw)
 
     def rv(v, positions, pairs, normals, **kw):
         calls[-1].update(v=np.array(v), frame_velocity=np.asarray(kw["frame_velocity"]))
         return real_rv(v, positions, pairs, normals, **kw)
 
-    simulation.resolve_contacts, simulation.remove_approach_velocity = rc, rv
+    contacts.resolve_contacts, contacts.remove_approach_velocity = rc, rv
     try:
         for _ in range(steps):
             sim.step()
     finally:
-        simulation.resolve_contacts, simulation.remove_approach_velocity = real_rc, real_rv
+        contacts.resolve_contacts, contacts.remove_approach_velocity = real_rc, real_rv
     out = {"diameter": np.array(sim.diameter), "lx": np.array(sim.lx), "ly": np.array(sim.ly)}
     for k, c in enumerate(calls):
         for key, val in c.items():
@@ -70,7 +73,6 @@ def capture(run_dir: str, steps: int, trace: str) -> None:
 
 def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list, int]:
     d, lx, ly = float(tr["diameter"]), float(tr["lx"]), float(tr["ly"])
-    yb = (0.0, ly)
     best_rc = best_rv = np.inf
     outs: list = []
     n_contacts = 0
@@ -82,6 +84,8 @@ def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list,
         n_contacts = 0
         for k in range(int(tr["n_calls"])):
             pos, dx = tr[f"{k}_positions"], tr[f"{k}_dx"]
+            # the lines of that step (traces recorded before 2026-12-22: the box)
+            yb = tuple(tr.get(f"{k}_y_bounds", (0.0, ly)))
             t0 = time.perf_counter()
             res = mod.resolve_contacts(pos, dx, d, lx, yb, neighbours=nl)
             t1 = time.perf_counter()
@@ -105,7 +109,8 @@ def _replay(mod, tr: dict, repeat: int, warm: bool) -> tuple[float, float, list,
             end = pos + res.dx
             assert contacts.overlaps(end, d, lx) <= 1e-9 * d, k
             assert (
-                end[:, 1].min() >= d / 2 - 1e-12 * d and end[:, 1].max() <= ly - d / 2 + 1e-12 * d
+                end[:, 1].min() >= yb[0] + d / 2 - 1e-12 * d
+                and end[:, 1].max() <= yb[1] - d / 2 + 1e-12 * d
             )
         best_rc, best_rv = min(best_rc, t_rc), min(best_rv, t_rv)
     return best_rc, best_rv, outs, n_contacts

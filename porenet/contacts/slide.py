@@ -51,6 +51,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from porenet.cholesky import PatternCholesky
+from porenet.contacts import _projection_kernels as _pk
 from porenet.contacts.geometry import candidate_pairs, overlaps
 from porenet.errors import InputError, require_range
 
@@ -582,36 +583,21 @@ class _Rows:
         """M[rows][:, rows] + ``shift``·I for sorted row indices, gathered from :meth:`gram`
         with index arithmetic (no sparse products: this is built once per active set)."""
         m = self.gram()
+        data, indices, indptr = _pk.gram_block_csc(
+            m.indptr, m.indices, m.data, np.ascontiguousarray(rows, dtype=np.int64), self.nc, shift
+        )
         nr = rows.size
-        local = np.full(self.nc, -1, dtype=np.int64)
-        local[rows] = np.arange(nr)
-        start = m.indptr[rows]
-        length = m.indptr[rows + 1] - start
-        ends = np.cumsum(length)
-        at = np.repeat(start - ends + length, length) + np.arange(ends[-1] if nr else 0)
-        new = local[m.indices[at]]
-        keep = new >= 0
-        col = np.repeat(np.arange(nr), length)[keep]
-        indices = new[keep]
-        data = m.data[at][keep]
-        data[indices == col] += shift
-        indptr = np.zeros(nr + 1, dtype=np.int64)
-        np.cumsum(np.bincount(col, minlength=nr), out=indptr[1:])
         return sp.csc_matrix((data, indices, indptr), shape=(nr, nr))
 
     def at(self, lam: np.ndarray) -> np.ndarray:
         """Aᵀλ, shape (2·ng,)."""
-        kp, m = self.kp, 2 * self.ng
-        c = np.bincount(self.pcols.ravel(), (self.pvals * lam[:kp, None]).ravel(), minlength=m)
-        if self.wcols.size:
-            c += np.bincount(self.wcols, self.wvals * lam[kp:], minlength=m)
-        return c
+        return _pk.apply_rows_transposed(
+            self.pcols, self.pvals, self.wcols, self.wvals, lam, 2 * self.ng
+        )
 
     def a(self, c: np.ndarray) -> np.ndarray:
         """A·c, shape (nc,)."""
-        return np.concatenate(
-            ((self.pvals * c[self.pcols]).sum(axis=1), self.wvals * c[self.wcols])
-        )
+        return _pk.apply_rows(self.pcols, self.pvals, self.wcols, self.wvals, c)
 
     def _masked_gram_solver(self, sel: np.ndarray, shift: float):
         """A solver for M[sel][:, sel] + shift·I through the system's :class:`PatternCholesky`
@@ -649,13 +635,16 @@ class _Rows:
         kp = self.kp
         rp = np.flatnonzero(active[:kp])
         rw = np.flatnonzero(active[kp:])
-        cols, inv = np.unique(
-            np.concatenate((self.pcols[rp].ravel(), self.wcols[rw])), return_inverse=True
-        )
-        m = cols.size
         npr, nw = rp.size, rw.size
-        lc_p = inv[: 4 * npr]
-        lc_w = inv[4 * npr :]
+        m = _pk.count_distinct(self.pcols, rp, self.wcols, rw, 2 * self.ng)
+        if m > _DENSE_MAX and npr + nw < m:
+            cols = lc_p = lc_w = None  # (the dual solve needs no local coordinates)
+        else:
+            cols, inv = _pk.unique_inverse(
+                np.concatenate((self.pcols[rp].ravel(), self.wcols[rw])), 2 * self.ng
+            )
+            lc_p = inv[: 4 * npr]
+            lc_w = inv[4 * npr :]
         if m <= _DENSE_MAX:
             a = np.zeros((npr + nw, m))
             a[np.repeat(np.arange(npr), 4), lc_p] = self.pvals[rp].ravel()
@@ -683,14 +672,10 @@ class _Rows:
                 ).solve
             pc, pv = self.pcols[rp], self.pvals[rp]
             wc, wv = self.wcols[rw], self.wvals[rw]
-            n2 = 2 * self.ng
 
             def solve_dual(b: np.ndarray) -> np.ndarray:
-                y = dual_solve(np.concatenate(((pv * b[pc]).sum(axis=1), wv * b[wc])))
-                x = b - np.bincount(pc.ravel(), (pv * y[:npr, None]).ravel(), minlength=n2)
-                if nw:
-                    x -= np.bincount(wc, wv * y[npr:], minlength=n2)
-                return x
+                y = dual_solve(_pk.apply_rows(pc, pv, wc, wv, b))
+                return _pk.subtract_rows_transposed(pc, pv, wc, wv, y, b)
 
             return solve_dual
 
@@ -840,8 +825,7 @@ def _solve_qp(
 
 def _max_step(x: np.ndarray, dx: np.ndarray) -> float:
     """Largest α ≤ 1 with x + α·dx ≥ 0 (x > 0)."""
-    neg = dx < 0.0
-    return min(1.0, float((-x[neg] / dx[neg]).min())) if neg.any() else 1.0
+    return _pk.largest_step(x, dx)
 
 
 def _solve_qp_ipm(

@@ -1,0 +1,182 @@
+"""Compiled helpers of the frictionless projection's QP solvers (:mod:`porenet.contacts.slide`).
+
+The slide rule and the ``project`` push-back spend most of a step in the active-set solver's
+set-up of its Newton matrices, not in their factorisations (measured at 40×40 grains, jammed
+pile: 12 ms of a 24 ms step in ``_Rows.newton_solver``, 4 ms of it gathering Gram blocks with
+numpy index arithmetic and 2 ms in ``np.unique``). These kernels do the same index work and the
+same floating-point operations in the same order as the numpy statements they replace, so the
+results are bit for bit those of the numpy path; ``tests/test_projection_kernels.py`` compares
+them with those statements (kept there as the plain-numpy reference).
+
+Constraint rows as in :class:`porenet.contacts.slide._Rows`: a pair row k has four entries
+(``pcols[k]``, ``pvals[k]``), a wall row one (``wcols``, ``wvals``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "apply_rows",
+    "apply_rows_transposed",
+    "count_distinct",
+    "gram_block_csc",
+    "largest_step",
+    "subtract_rows_transposed",
+    "unique_inverse",
+]
+
+
+@njit(cache=True)
+def gram_block_csc(indptr, indices, data, rows, nc, shift):  # pragma: no cover - compiled
+    """M[rows][:, rows] + ``shift``·I for a symmetric CSC matrix M (nc × nc, sorted indices) and
+    sorted ``rows``: returns (data, indices, indptr) of the block in CSC, entries in M's order
+    within each column."""
+    nr = rows.shape[0]
+    local = np.full(nc, -1, np.int64)
+    for c in range(nr):
+        local[rows[c]] = c
+    total = 0
+    for c in range(nr):
+        r = rows[c]
+        total += indptr[r + 1] - indptr[r]
+    out_data = np.empty(total, np.float64)
+    out_indices = np.empty(total, np.int64)
+    out_indptr = np.zeros(nr + 1, np.int64)
+    q = 0
+    for c in range(nr):
+        r = rows[c]
+        for p in range(indptr[r], indptr[r + 1]):
+            i = local[indices[p]]
+            if i >= 0:
+                v = data[p]
+                if i == c:
+                    v += shift
+                out_data[q] = v
+                out_indices[q] = i
+                q += 1
+        out_indptr[c + 1] = q
+    return out_data[:q], out_indices[:q], out_indptr
+
+
+@njit(cache=True)
+def unique_inverse(values, size):  # pragma: no cover - compiled
+    """``np.unique(values, return_inverse=True)`` for integers in [0, size)."""
+    pos = np.full(size, -1, np.int64)
+    for v in values:
+        pos[v] = 0
+    m = 0
+    for v in range(size):
+        if pos[v] == 0:
+            pos[v] = m
+            m += 1
+    uniq = np.empty(m, np.int64)
+    for v in range(size):
+        if pos[v] >= 0:
+            uniq[pos[v]] = v
+    inverse = np.empty(values.shape[0], np.int64)
+    for k in range(values.shape[0]):
+        inverse[k] = pos[values[k]]
+    return uniq, inverse
+
+
+@njit(cache=True)
+def count_distinct(pcols, rp, wcols, rw, size):  # pragma: no cover - compiled
+    """How many distinct coordinates the pair rows ``rp`` and the wall rows ``rw`` touch."""
+    seen = np.zeros(size, np.bool_)
+    m = 0
+    for k in rp:
+        for t in range(4):
+            v = pcols[k, t]
+            if not seen[v]:
+                seen[v] = True
+                m += 1
+    for k in rw:
+        v = wcols[k]
+        if not seen[v]:
+            seen[v] = True
+            m += 1
+    return m
+
+
+@njit(cache=True)
+def apply_rows(pcols, pvals, wcols, wvals, c):  # pragma: no cover - compiled
+    """A·c: per pair row the four products summed left to right (numpy's order for a length-4
+    row sum), then the wall rows."""
+    kp = pcols.shape[0]
+    nw = wcols.shape[0]
+    out = np.empty(kp + nw, np.float64)
+    for k in range(kp):
+        s = 0.0
+        for t in range(4):
+            s += pvals[k, t] * c[pcols[k, t]]
+        out[k] = s
+    for k in range(nw):
+        out[kp + k] = wvals[k] * c[wcols[k]]
+    return out
+
+
+@njit(cache=True)
+def apply_rows_transposed(pcols, pvals, wcols, wvals, lam, size):  # pragma: no cover
+    """Aᵀλ (length ``size``): the pair rows accumulated in row order (as ``np.bincount``), the
+    wall rows accumulated apart and added after (as the numpy statement does)."""
+    kp = pcols.shape[0]
+    out = np.zeros(size, np.float64)
+    for k in range(kp):
+        lk = lam[k]
+        for t in range(4):
+            out[pcols[k, t]] += pvals[k, t] * lk
+    nw = wcols.shape[0]
+    if nw:
+        walls = np.zeros(size, np.float64)
+        for k in range(nw):
+            walls[wcols[k]] += wvals[k] * lam[kp + k]
+        for v in range(size):
+            out[v] += walls[v]
+    return out
+
+
+@njit(cache=True)
+def subtract_rows_transposed(pcols, pvals, wcols, wvals, y, b):  # pragma: no cover
+    """b − Aᵀy, as the numpy statement orders it: (b − pair rows) − wall rows, each
+    accumulated in row order."""
+    size = b.shape[0]
+    kp = pcols.shape[0]
+    acc = np.zeros(size, np.float64)
+    for k in range(kp):
+        yk = y[k]
+        for t in range(4):
+            acc[pcols[k, t]] += pvals[k, t] * yk
+    x = np.empty(size, np.float64)
+    for v in range(size):
+        x[v] = b[v] - acc[v]
+    nw = wcols.shape[0]
+    if nw:
+        for v in range(size):
+            acc[v] = 0.0
+        for k in range(nw):
+            acc[wcols[k]] += wvals[k] * y[kp + k]
+        for v in range(size):
+            x[v] -= acc[v]
+    return x
+
+
+@njit(cache=True)
+def largest_step(x, dx):  # pragma: no cover - compiled
+    """Largest α ≤ 1 with x + α·dx ≥ 0 (x > 0), as ``min(1, min(−x/dx over dx < 0))``; a NaN
+    among the ratios gives 1, as that Python statement does."""
+    found = False
+    nan = False
+    m = np.inf
+    for k in range(x.shape[0]):
+        if dx[k] < 0.0:
+            found = True
+            v = -x[k] / dx[k]
+            if v != v:
+                nan = True
+            elif v < m:
+                m = v
+    if not found or nan:
+        return 1.0
+    return min(1.0, m)

@@ -1,0 +1,192 @@
+"""The compiled helpers of the projection QPs against the numpy statements they replaced (kept
+here as the reference): equal bit for bit, so the slide rule and the ``project`` push-back give
+the same runs as before the kernels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from porenet.contacts import _projection_kernels as pk
+from porenet.contacts.slide import _Rows, resolve_contacts
+
+
+def random_rows(seed: int, ng: int = 60, kp: int = 150, nw: int = 12) -> _Rows:
+    """A constraint system with random pairs (repeats allowed), unit normals, some pinned
+    grains and wall rows at both walls."""
+    rng = np.random.default_rng(seed)
+    pa = rng.integers(0, ng, kp)
+    pb = (pa + rng.integers(1, ng, kp)) % ng
+    angle = rng.uniform(0.0, 2.0 * np.pi, kp)
+    nrm = np.column_stack((np.cos(angle), np.sin(angle)))
+    mob = rng.random(ng) > 0.1
+    walls = rng.choice(ng, nw, replace=False)
+    return _Rows.with_walls(ng, pa, pb, nrm, mob, walls[: nw // 2], walls[nw // 2 :])
+
+
+def spread(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Values over many decades and both signs: sums whose order shows in the last bits."""
+    return rng.standard_normal(size) * 10.0 ** rng.integers(-6, 7, size)
+
+
+# the numpy statements the kernels replaced --------------------------------------------------
+
+
+def at_reference(rows: _Rows, lam: np.ndarray) -> np.ndarray:
+    kp, m = rows.kp, 2 * rows.ng
+    c = np.bincount(rows.pcols.ravel(), (rows.pvals * lam[:kp, None]).ravel(), minlength=m)
+    if rows.wcols.size:
+        c += np.bincount(rows.wcols, rows.wvals * lam[kp:], minlength=m)
+    return c
+
+
+def a_reference(rows: _Rows, c: np.ndarray) -> np.ndarray:
+    return np.concatenate(((rows.pvals * c[rows.pcols]).sum(axis=1), rows.wvals * c[rows.wcols]))
+
+
+def gram_block_reference(rows: _Rows, sel: np.ndarray, shift: float) -> sp.csc_matrix:
+    m = rows.gram()
+    nr = sel.size
+    local = np.full(rows.nc, -1, dtype=np.int64)
+    local[sel] = np.arange(nr)
+    start = m.indptr[sel]
+    length = m.indptr[sel + 1] - start
+    ends = np.cumsum(length)
+    at = np.repeat(start - ends + length, length) + np.arange(ends[-1] if nr else 0)
+    new = local[m.indices[at]]
+    keep = new >= 0
+    col = np.repeat(np.arange(nr), length)[keep]
+    indices = new[keep]
+    data = m.data[at][keep]
+    data[indices == col] += shift
+    indptr = np.zeros(nr + 1, dtype=np.int64)
+    np.cumsum(np.bincount(col, minlength=nr), out=indptr[1:])
+    return sp.csc_matrix((data, indices, indptr), shape=(nr, nr))
+
+
+def dual_reference(pc, pv, wc, wv, y, b):
+    n2 = b.size
+    npr = pc.shape[0]
+    x = b - np.bincount(pc.ravel(), (pv * y[:npr, None]).ravel(), minlength=n2)
+    if wc.size:
+        x -= np.bincount(wc, wv * y[npr:], minlength=n2)
+    return x
+
+
+def max_step_reference(x: np.ndarray, dx: np.ndarray) -> float:
+    neg = dx < 0.0
+    return min(1.0, float((-x[neg] / dx[neg]).min())) if neg.any() else 1.0
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+# tests ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_row_products_match_numpy_bit_for_bit(seed):
+    rows = random_rows(seed)
+    rng = np.random.default_rng(100 + seed)
+    lam = spread(rng, rows.nc)
+    c = spread(rng, 2 * rows.ng)
+    assert same_bits(rows.at(lam), at_reference(rows, lam))
+    assert same_bits(rows.a(c), a_reference(rows, c))
+
+
+def test_row_products_without_wall_rows():
+    rng = np.random.default_rng(7)
+    ng, kp = 20, 30
+    pa = rng.integers(0, ng, kp)
+    pb = (pa + 1) % ng
+    nrm = np.tile([1.0, 0.0], (kp, 1))
+    empty = np.empty(0, np.int64)
+    rows = _Rows.with_walls(ng, pa, pb, nrm, np.ones(ng, bool), empty, empty)
+    lam = spread(rng, rows.nc)
+    assert same_bits(rows.at(lam), at_reference(rows, lam))
+    c = spread(rng, 2 * ng)
+    assert same_bits(rows.a(c), a_reference(rows, c))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_gram_block_matches_numpy_bit_for_bit(seed):
+    rows = random_rows(seed)
+    rng = np.random.default_rng(200 + seed)
+    for size in (0, 1, rows.nc // 3, rows.nc):
+        sel = np.sort(rng.choice(rows.nc, size, replace=False))
+        shift = float(rng.uniform(1e-7, 1.0))
+        got, ref = rows.gram_block(sel, shift), gram_block_reference(rows, sel, shift)
+        assert got.shape == ref.shape
+        for name in ("data", "indices", "indptr"):
+            assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+        assert same_bits(got.data, ref.data)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_dual_update_matches_numpy_bit_for_bit(seed):
+    rows = random_rows(seed)
+    rng = np.random.default_rng(300 + seed)
+    rp = np.flatnonzero(rng.random(rows.kp) < 0.6)
+    rw = np.flatnonzero(rng.random(rows.nc - rows.kp) < 0.6)
+    pc, pv, wc, wv = rows.pcols[rp], rows.pvals[rp], rows.wcols[rw], rows.wvals[rw]
+    b = spread(rng, 2 * rows.ng)
+    y = spread(rng, rp.size + rw.size)
+    assert same_bits(
+        pk.subtract_rows_transposed(pc, pv, wc, wv, y, b), dual_reference(pc, pv, wc, wv, y, b)
+    )
+    ref = np.concatenate(((pv * b[pc]).sum(axis=1), wv * b[wc]))
+    assert same_bits(pk.apply_rows(pc, pv, wc, wv, b), ref)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_unique_and_count_match_numpy(seed):
+    rows = random_rows(seed)
+    rng = np.random.default_rng(400 + seed)
+    rp = np.flatnonzero(rng.random(rows.kp) < 0.3)
+    rw = np.flatnonzero(rng.random(rows.nc - rows.kp) < 0.5)
+    values = np.concatenate((rows.pcols[rp].ravel(), rows.wcols[rw]))
+    uniq, inverse = pk.unique_inverse(values, 2 * rows.ng)
+    ref_uniq, ref_inverse = np.unique(values, return_inverse=True)
+    assert np.array_equal(uniq, ref_uniq) and np.array_equal(inverse, ref_inverse)
+    assert pk.count_distinct(rows.pcols, rp, rows.wcols, rw, 2 * rows.ng) == ref_uniq.size
+
+
+def test_largest_step_matches_the_python_statement():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        x = rng.uniform(1e-9, 2.0, 40)
+        dx = spread(rng, 40)
+        assert pk.largest_step(x, dx) == max_step_reference(x, dx)
+    x = np.ones(3)
+    assert pk.largest_step(x, np.array([1.0, 2.0, 0.0])) == 1.0  # no decreasing entry
+    assert pk.largest_step(x, np.array([-4.0, 1.0, -0.5])) == 0.25
+    nan = np.array([np.nan, 1.0, 1.0])
+    dx = np.array([-1.0, -4.0, 1.0])
+    assert pk.largest_step(nan, dx) == max_step_reference(nan, dx) == 1.0
+
+
+def test_jammed_projection_unchanged_by_the_kernels(monkeypatch):
+    """A projection of a dense pile (many rounds of the active-set solver and its dual
+    branch) gives the same displacements bit for bit with the numpy statements patched back."""
+    rng = np.random.default_rng(11)
+    d, n_side = 1.0, 12
+    lx = n_side * d
+    gx, gy = np.meshgrid(np.arange(n_side), np.arange(n_side))
+    pos = np.column_stack(((gx.ravel() + 0.5 * (gy.ravel() % 2)) * d, gy.ravel() * 0.87 * d))
+    pos[:, 0] %= lx
+    pos[:, 1] += 1.0
+    y_bounds = (0.45, pos[:, 1].max() + 0.55)
+    dx = rng.normal(0.0, 0.08, pos.shape)
+    dx[:, 1] -= 0.1
+    fast = resolve_contacts(pos, dx, d, lx, y_bounds)
+    monkeypatch.setattr(_Rows, "at", at_reference)
+    monkeypatch.setattr(_Rows, "a", a_reference)
+    monkeypatch.setattr(_Rows, "gram_block", gram_block_reference)
+    monkeypatch.setattr(pk, "largest_step", max_step_reference)
+    monkeypatch.setattr(pk, "subtract_rows_transposed", dual_reference)
+    slow = resolve_contacts(pos, dx, d, lx, y_bounds)
+    assert fast.n_newton > 0
+    assert same_bits(fast.dx, slow.dx)
