@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,6 +159,8 @@ def test_tiny_report_end_to_end(tmp_path):
     # and it computed none of them: the page says it reused them all
     assert again["run_makespan"]["computed"] == 0
     assert f"reusing all {again['run_makespan']['runs']} finished runs" in index.read_text()
+    # from the folder it was given (not the default out/report/<preset>/)
+    assert f"finished runs from `{tmp_path / 'runs'}/`" in index.read_text()
     assert again["fit"] == numbers["fit"] and again["kappa"] == numbers["kappa"]
     shutil.rmtree(tmp_path / "runs" / "main" / "phi_0.570" / "seed_0002")
     with pytest.raises(InputError, match="main runs are not finished"):
@@ -238,7 +241,10 @@ def test_the_paper_preset_is_the_papers_set_up_run_to_steady_state():
 
 
 def test_the_page_says_how_many_runs_the_invocation_computed_and_reused():
-    from verification.report import _invocation_sentence
+    from verification.report import ROOT, _invocation_sentence, _shown_folder
+
+    assert _shown_folder(ROOT / "out" / "report" / "paper") == "out/report/paper/"
+    assert _shown_folder(Path("/elsewhere/runs/")) == "/elsewhere/runs/"
 
     assert _invocation_sentence(5440.4, 73, 73, "out/") == (
         "this invocation took 5440 s wall time and computed all 73 runs"

@@ -558,6 +558,17 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
     }
 
 
+def _shown_folder(folder: Path) -> str:
+    """``folder`` as a page names it: relative to the repository when inside it (the default
+    ``out/report/<preset>/``), else as given; with a trailing slash."""
+    folder = Path(folder)
+    try:
+        shown = folder.resolve().relative_to(ROOT.resolve()).as_posix()
+    except ValueError:
+        shown = str(folder)
+    return shown.rstrip("/") + "/"
+
+
 def _invocation_sentence(wall: float, computed: int, runs: int, runs_dir: str) -> str:
     """What this invocation did: the runs it computed and the finished ones it reused."""
     took = f"this invocation took {wall:.0f} s wall time"
@@ -968,6 +979,7 @@ def build_report(
                 sens_steps=sens_steps,
                 sens_not_run=sens_not_run,
                 history=history,
+                runs_shown=_shown_folder(runs),
             )
         ),
     )
@@ -1002,6 +1014,7 @@ class ReportData:
     history: dict
     fit_bootstrap: object = None
     time_by_part: list = field(default_factory=list)
+    runs_shown: str = ""  # the runs folder as the page names it (see _shown_folder)
 
 
 def _markdown(r: ReportData) -> str:
@@ -1010,7 +1023,10 @@ def _markdown(r: ReportData) -> str:
     delta_table, wall, run_wall, prov = r.delta_table, r.wall, r.run_wall, r.prov
     d = config.grains.diameter
     invocation = _invocation_sentence(
-        wall, r.makespan["computed"], r.makespan["runs"], f"out/report/{preset.name}/"
+        wall,
+        r.makespan["computed"],
+        r.makespan["runs"],
+        r.runs_shown or f"out/report/{preset.name}/",
     )
     lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
     lines += [
