@@ -25,6 +25,13 @@ def random_rows(seed: int, ng: int = 60, kp: int = 150, nw: int = 12) -> _Rows:
     return _Rows.with_walls(ng, pa, pb, nrm, mob, walls[: nw // 2], walls[nw // 2 :])
 
 
+def active_subset(rows: _Rows, seed: int, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Random pair rows and wall rows (indices), each kept with probability ``share``."""
+    rng = np.random.default_rng(seed)
+    rp = np.flatnonzero(rng.random(rows.kp) < share)
+    return rp, np.flatnonzero(rng.random(rows.nc - rows.kp) < share)
+
+
 def spread(rng: np.random.Generator, size: int) -> np.ndarray:
     """Values over many decades and both signs: sums whose order shows in the last bits."""
     return rng.standard_normal(size) * 10.0 ** rng.integers(-6, 7, size)
@@ -128,9 +135,8 @@ def test_gram_block_matches_numpy_bit_for_bit(seed):
 @pytest.mark.parametrize("seed", range(4))
 def test_dual_update_matches_numpy_bit_for_bit(seed):
     rows = random_rows(seed)
-    rng = np.random.default_rng(300 + seed)
-    rp = np.flatnonzero(rng.random(rows.kp) < 0.6)
-    rw = np.flatnonzero(rng.random(rows.nc - rows.kp) < 0.6)
+    rp, rw = active_subset(rows, 300 + seed, 0.6)
+    rng = np.random.default_rng(350 + seed)
     pc, pv, wc, wv = rows.pcols[rp], rows.pvals[rp], rows.wcols[rw], rows.wvals[rw]
     b = spread(rng, 2 * rows.ng)
     y = spread(rng, rp.size + rw.size)
@@ -144,9 +150,7 @@ def test_dual_update_matches_numpy_bit_for_bit(seed):
 @pytest.mark.parametrize("seed", range(4))
 def test_unique_and_count_match_numpy(seed):
     rows = random_rows(seed)
-    rng = np.random.default_rng(400 + seed)
-    rp = np.flatnonzero(rng.random(rows.kp) < 0.3)
-    rw = np.flatnonzero(rng.random(rows.nc - rows.kp) < 0.5)
+    rp, rw = active_subset(rows, 400 + seed, 0.4)
     values = np.concatenate((rows.pcols[rp].ravel(), rows.wcols[rw]))
     uniq, inverse = pk.unique_inverse(values, 2 * rows.ng)
     ref_uniq, ref_inverse = np.unique(values, return_inverse=True)

@@ -121,20 +121,30 @@ def apply_rows(pcols, pvals, wcols, wvals, c):  # pragma: no cover - compiled
 def apply_rows_transposed(pcols, pvals, wcols, wvals, lam, size):  # pragma: no cover
     """Aᵀλ (length ``size``): the pair rows accumulated in row order (as ``np.bincount``), the
     wall rows accumulated apart and added after (as the numpy statement does)."""
-    kp = pcols.shape[0]
     out = np.zeros(size, np.float64)
-    for k in range(kp):
-        lk = lam[k]
-        for t in range(4):
-            out[pcols[k, t]] += pvals[k, t] * lk
-    nw = wcols.shape[0]
-    if nw:
+    _add_pair_rows(pcols, pvals, lam, out)
+    if wcols.shape[0]:
         walls = np.zeros(size, np.float64)
-        for k in range(nw):
-            walls[wcols[k]] += wvals[k] * lam[kp + k]
+        _add_wall_rows(wcols, wvals, lam, pcols.shape[0], walls)
         for v in range(size):
             out[v] += walls[v]
     return out
+
+
+@njit(cache=True)
+def _add_pair_rows(pcols, pvals, lam, out):  # pragma: no cover - compiled
+    """out += (pair rows)ᵀ λ, accumulated in row order."""
+    for k in range(pcols.shape[0]):
+        lk = lam[k]
+        for t in range(4):
+            out[pcols[k, t]] += pvals[k, t] * lk
+
+
+@njit(cache=True)
+def _add_wall_rows(wcols, wvals, lam, kp, out):  # pragma: no cover - compiled
+    """out += (wall rows)ᵀ λ[kp:], accumulated in row order."""
+    for k in range(wcols.shape[0]):
+        out[wcols[k]] += wvals[k] * lam[kp + k]
 
 
 @njit(cache=True)
@@ -142,21 +152,15 @@ def subtract_rows_transposed(pcols, pvals, wcols, wvals, y, b):  # pragma: no co
     """b − Aᵀy, as the numpy statement orders it: (b − pair rows) − wall rows, each
     accumulated in row order."""
     size = b.shape[0]
-    kp = pcols.shape[0]
     acc = np.zeros(size, np.float64)
-    for k in range(kp):
-        yk = y[k]
-        for t in range(4):
-            acc[pcols[k, t]] += pvals[k, t] * yk
+    _add_pair_rows(pcols, pvals, y, acc)
     x = np.empty(size, np.float64)
     for v in range(size):
         x[v] = b[v] - acc[v]
-    nw = wcols.shape[0]
-    if nw:
+    if wcols.shape[0]:
         for v in range(size):
             acc[v] = 0.0
-        for k in range(nw):
-            acc[wcols[k]] += wvals[k] * y[kp + k]
+        _add_wall_rows(wcols, wvals, y, pcols.shape[0], acc)
         for v in range(size):
             x[v] -= acc[v]
     return x
