@@ -1012,9 +1012,9 @@ class ReportData:
     sens_steps: dict
     sens_not_run: list
     history: dict
+    runs_shown: str  # the runs folder as the page names it (see _shown_folder)
     fit_bootstrap: object = None
     time_by_part: list = field(default_factory=list)
-    runs_shown: str = ""  # the runs folder as the page names it (see _shown_folder)
 
 
 def _markdown(r: ReportData) -> str:
@@ -1023,10 +1023,7 @@ def _markdown(r: ReportData) -> str:
     delta_table, wall, run_wall, prov = r.delta_table, r.wall, r.run_wall, r.prov
     d = config.grains.diameter
     invocation = _invocation_sentence(
-        wall,
-        r.makespan["computed"],
-        r.makespan["runs"],
-        r.runs_shown or f"out/report/{preset.name}/",
+        wall, r.makespan["computed"], r.makespan["runs"], r.runs_shown
     )
     lines = [f"# Reproducibility report — preset `{preset.name}`", ""]
     lines += [
