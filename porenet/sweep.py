@@ -36,9 +36,13 @@ FINISHED = ("steady", "step cap", "layer torn")
 
 @dataclass(frozen=True)
 class SweepTask:
+    """One run of a sweep. ``config``: this run's own base configuration, for a sweep that
+    mixes cases in one pool (the report's sensitivity cases); None takes the sweep's."""
+
     porosity: float
     seed: int
     folder: Path
+    config: SimulationConfig | None = None
 
 
 #: largest sweep the command line accepts (porosities, and porosities × realizations)
@@ -106,8 +110,14 @@ def parse_porosities(text: str) -> list[float]:
 
 
 def tasks_for(
-    out: str | Path, porosities: list[float], realizations: int, first_seed: int = 1
+    out: str | Path,
+    porosities: list[float],
+    realizations: int,
+    first_seed: int = 1,
+    config: SimulationConfig | None = None,
 ) -> list[SweepTask]:
+    """The runs of ``porosities`` × ``realizations`` under ``out`` (see :class:`SweepTask` for
+    ``config``)."""
     require_int("--realizations", realizations, 1, MAX_RUNS)
     require_int("--first-seed", first_seed, 0, MAX_INT - realizations)
     total = len(porosities) * realizations
@@ -117,7 +127,7 @@ def tasks_for(
             f"allowed at most {MAX_RUNS} in one sweep"
         )
     return [
-        SweepTask(p, first_seed + r, run_folder(out, p, first_seed + r))
+        SweepTask(p, first_seed + r, run_folder(out, p, first_seed + r), config)
         for p in porosities
         for r in range(realizations)
     ]
@@ -140,9 +150,12 @@ def is_finished(folder: Path) -> bool:
 
 
 def task_config(config: SimulationConfig, task: SweepTask) -> SimulationConfig:
-    """The configuration of one run of the sweep (curve path made absolute, as stored)."""
+    """The configuration of one run of the sweep (curve path made absolute, as stored): the
+    task's own base configuration if it has one, else the sweep's ``config``."""
     from porenet.runner import _absolute_curve
 
+    if task.config is not None:
+        config = task.config
     cfg = config.with_overrides({"network.porosity": task.porosity, "network.seed": task.seed})
     return _absolute_curve(cfg)
 
@@ -280,17 +293,17 @@ def run_sweep(
     """Run all tasks; under MPI with more than one rank, rank r takes tasks r, r+size, …
 
     Before anything runs: every task's configuration is validated, the output folder is
-    checked (``out``, default the tasks' common folder), the memory of ``jobs`` simultaneous
-    runs is estimated, and every existing run folder is verified (readable files, the same
-    configuration as requested).
+    checked (``out``, default the folder of each case the tasks belong to), the memory of
+    ``jobs`` simultaneous runs is estimated, and every existing run folder is verified
+    (readable files, the same configuration as requested). Tasks with their own
+    configuration (:class:`SweepTask`) run in the same pool, in the order given.
     """
     require_int("--jobs", jobs, 1, MAX_JOBS)
     for t in tasks:  # validate every configuration before starting anything
         task_config(config, t)
-    if out is None and tasks:
-        out = tasks[0].folder.parent.parent
-    if out is not None:
-        check_output_dir(out)
+    outs = [out] if out is not None else list(dict.fromkeys(t.folder.parent.parent for t in tasks))
+    for folder in outs:
+        check_output_dir(folder)
     comm = mpi_comm()
     parallel = comm.Get_size() if comm is not None and comm.Get_size() > 1 else jobs
     if tasks:

@@ -387,3 +387,74 @@ def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(
     (damaged / "summary.json").write_text("[1, 2]")
     slide = next(r for r in run_time_by_part(tmp_path) if r["part"] == "contact_rule_slide")
     assert slide["runs"] == 2 and slide["run_s"] == 60.0
+
+
+def test_the_sensitivity_cases_are_the_tables_rows_and_the_pool_starts_the_slowest():
+    from verification.report import PRESETS, SLOW_CASES, pool_order, sensitivity_cases
+
+    preset = PRESETS["paper"]
+    cfg = preset.config()
+    cases = sensitivity_cases(preset, cfg, l2w_curve=True)
+    labels = [label for phi, label, _ in cases if phi == 0.71]
+    assert labels == [
+        "pressure_x10",
+        "pressure_x0.1",
+        "reservoirs_at_outermost_grains",
+        "line_push_project",
+        "cell_length_2w",
+        "contact_rule_slide",
+        "dt_halved",
+    ]
+    assert [label for phi, label, _ in cases if phi == 0.80] == labels
+    over = {(phi, label): ov for phi, label, ov in cases}
+    assert over[(0.71, "dt_halved")]["dynamics.dt"] == cfg.dynamics.dt / 2
+    assert over[(0.71, "dt_halved")]["run.max_steps"] == 2 * preset.max_steps
+    assert over[(0.80, "contact_rule_slide")]["run.max_steps"] == preset.frictionless_max_steps
+    assert over[(0.71, "pressure_x0.1")]["flow.pressure_drop"] == 0.1 * cfg.flow.pressure_drop
+    assert "cell_length_2w" not in [c[1] for c in sensitivity_cases(preset, cfg, False)]
+    # under the slide rule neither the slide case nor the project push-back is a comparison
+    slide = cfg.with_overrides({"dynamics.contact_rule": "slide"})
+    assert {c[1] for c in sensitivity_cases(preset, slide, True)} == {
+        "pressure_x10",
+        "pressure_x0.1",
+        "reservoirs_at_outermost_grains",
+        "cell_length_2w",
+        "dt_halved",
+    }
+    order = [(phi, label) for phi, label, _ in pool_order(cases)]
+    assert sorted(order) == sorted((phi, label) for phi, label, _ in cases)
+    assert order[:6] == [(p, c) for c in SLOW_CASES for p in (0.80, 0.71)]
+    assert [p for p, _ in order[6:]] == [0.80] * 4 + [0.71] * 4
+
+
+def test_a_sweep_runs_tasks_of_several_configurations_in_one_pool(tmp_path):
+    """Each task with its own configuration (the report's sensitivity cases) runs with it,
+    sequentially and in a pool of two, and a rerun finds every run finished."""
+    from porenet.params import SimulationConfig, load_config
+    from porenet.sweep import run_sweep, tasks_for
+
+    cfg = SimulationConfig().with_overrides(
+        {"network.nx": 6, "network.ny": 6, "run.max_steps": 4, "run.checkpoint_every": 2}
+    )
+    dp = cfg.flow.pressure_drop
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        tasks = [
+            *tasks_for(
+                out / "x10", [0.7], 1, config=cfg.with_overrides({"flow.pressure_drop": 10 * dp})
+            ),
+            *tasks_for(out / "base", [0.6, 0.7], 1),
+        ]
+        results = run_sweep(cfg, tasks, jobs=jobs, stream=None)
+        assert sorted(r["status"] for r in results) == ["step cap"] * 3
+        stored = {
+            f.parent.relative_to(out).as_posix(): load_config(f).flow.pressure_drop
+            for f in out.glob("*/*/*/config.toml")
+        }
+        assert stored == {
+            "x10/phi_0.700/seed_0001": 10 * dp,
+            "base/phi_0.600/seed_0001": dp,
+            "base/phi_0.700/seed_0001": dp,
+        }
+        again = run_sweep(cfg, tasks, jobs=jobs, stream=None)
+        assert all(r.get("skipped") for r in again)

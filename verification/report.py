@@ -45,6 +45,8 @@ from porenet.runner import resume_run
 from porenet.sweep import is_finished, run_folder, run_sweep, tasks_for
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the permeability curve of the cell of length l = 2w (a sensitivity case)
+L2W_CURVE = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
 
 #: what the paper says, quoted from its Section III (for the comparison table)
 PAPER = {
@@ -503,6 +505,71 @@ def comparison_rows(
     return rows
 
 
+def sensitivity_cases(
+    preset: Preset, config: SimulationConfig, l2w_curve: bool
+) -> list[tuple[float, str, dict]]:
+    """The sensitivity cases as ``(porosity, label, overrides of the preset's config)``, per
+    porosity in the order of the page's table: the parameters first, then the modelling
+    choices (DESIGN §3.7–3.8), the slide rule (it never settles: its own stated cap, like the
+    ``project`` push-back) and Δt halved (twice the steps, twice the steady-state window).
+    ``l2w_curve``: whether the l = 2w permeability curve exists."""
+    frac = config.dynamics.max_step_fraction
+    dp = config.flow.pressure_drop
+    frictionless_cap = min(preset.max_steps, preset.frictionless_max_steps)
+    stop_rule = config.dynamics.contact_rule == "stop"
+    per_phi: list[tuple[str, dict]] = [
+        ("pressure_x10", {"flow.pressure_drop": 10 * dp}),
+        ("pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}),
+        ("reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"}),
+    ]
+    if stop_rule and config.dynamics.line_push == "along_flow":
+        per_phi.append(
+            (
+                "line_push_project",
+                {"dynamics.line_push": "project", "run.max_steps": frictionless_cap},
+            )
+        )
+    if l2w_curve:
+        per_phi.append(("cell_length_2w", {"curve": str(L2W_CURVE)}))
+    if stop_rule:
+        per_phi.append(
+            (
+                "contact_rule_slide",
+                {"dynamics.contact_rule": "slide", "run.max_steps": frictionless_cap},
+            )
+        )
+    per_phi.append(
+        (
+            "dt_halved",
+            {
+                "dynamics.max_step_fraction": frac / 2,
+                "dynamics.dt": config.dynamics.dt / 2,
+                "run.max_steps": 2 * preset.max_steps,
+                "run.steady_window": 2 * config.run.steady_window,
+            },
+        )
+    )
+    return [(phi, label, ov) for phi in preset.sensitivity_porosities for label, ov in per_phi]
+
+
+#: the sensitivity cases whose runs take longest: slower steps (the frictionless projection's
+#: QPs, docs/dynamics.md) or twice the steps (Δt halved)
+SLOW_CASES = ("contact_rule_slide", "dt_halved", "line_push_project")
+
+
+def pool_order(cases: list[tuple[float, str, dict]]) -> list[tuple[float, str, dict]]:
+    """The cases in the order their runs enter the one pool: longest expected first (the
+    :data:`SLOW_CASES`, then the rest; higher porosities, which take more steps to settle,
+    first within each), so that no job is left alone with a long run at the end."""
+
+    def key(case: tuple[float, str, dict]) -> tuple[int, float]:
+        phi, label, _ = case
+        slow = SLOW_CASES.index(label) if label in SLOW_CASES else len(SLOW_CASES)
+        return slow, -phi
+
+    return sorted(cases, key=key)
+
+
 def _resume_to(args: tuple[Path, int]) -> str:
     return resume_run(args[0], max_steps=args[1])["status"]
 
@@ -809,27 +876,27 @@ def build_report(
 
     # 4. sensitivity ------------------------------------------------------------------------------
     sens_seeds = seeds[: preset.sensitivity_realizations]
-    frac = config.dynamics.max_step_fraction
-    dp = config.flow.pressure_drop
-    alt_curve = ROOT / "porenet" / "data" / "permeability_curve_l2w.json"
-
     sens_not_run: list[str] = []
+    cases = sensitivity_cases(preset, config, L2W_CURVE.is_file())
 
-    def sens_case(phi: float, label: str, overrides: dict, extend_to: int | None = None):
-        cfg = config.with_overrides(overrides)
-        folder = runs / "sensitivity" / label
-        folders = [run_folder(folder, phi, s) for s in sens_seeds]
-        if existing_runs_only:
-            if not all(is_finished(f) for f in folders):
-                sens_not_run.append(f"`{label}` at φ = {phi:.2f}")
-                return None
-        elif extend_to is None:
-            run_sweep(cfg, tasks_for(folder, [phi], len(sens_seeds)), jobs=jobs)
-        else:
-            sources = [run_folder(main_runs, phi, s) for s in sens_seeds]
-            extend_runs(sources, folders, extend_to, jobs)
-        sens_steps.setdefault(phi, {})[label] = _mean_steady_steps(folders)
-        return _sens_row(label, folders, d, lx_of[phi])
+    def case_folders(phi: float, label: str) -> list[Path]:
+        return [run_folder(runs / "sensitivity" / label, phi, s) for s in sens_seeds]
+
+    if not existing_runs_only:
+        # every case of every porosity in one pool (a pool per case idles a job whenever its
+        # runs differ in length), the slowest first
+        tasks = [
+            task
+            for phi, label, overrides in pool_order(cases)
+            for task in tasks_for(
+                runs / "sensitivity" / label,
+                [phi],
+                len(sens_seeds),
+                config=config.with_overrides(overrides),
+            )
+        ]
+        if tasks:
+            run_sweep(config, tasks, jobs=jobs)
 
     sens_by_phi: dict[float, list] = {}
     sens_steps: dict[float, dict] = {}  # mean steps to steady per case (None: not all steady)
@@ -837,52 +904,19 @@ def build_report(
         base_folders = [run_folder(main_runs, phi, s) for s in sens_seeds]
         sens_steps[phi] = {"reference": _mean_steady_steps(base_folders)}
         rows = [_sens_row("reference", base_folders, d, lx_of[phi])]
-        # a page made within a time budget has the first cases: the parameters first, then
-        # the modelling choices (DESIGN §3.7–3.8); the slide rule (it never settles) runs to its
-        # own stated cap with slower steps, the Δt case takes twice the steps: they go last
-        rows.append(sens_case(phi, "pressure_x10", {"flow.pressure_drop": 10 * dp}))
-        rows.append(sens_case(phi, "pressure_x0.1", {"flow.pressure_drop": 0.1 * dp}))
-        rows.append(
-            sens_case(phi, "reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"})
-        )
-        frictionless_cap = min(preset.max_steps, preset.frictionless_max_steps)
-        if config.dynamics.contact_rule == "stop" and config.dynamics.line_push == "along_flow":
-            rows.append(
-                sens_case(
-                    phi,
-                    "line_push_project",
-                    {"dynamics.line_push": "project", "run.max_steps": frictionless_cap},
-                )
-            )
-        if alt_curve.is_file():
-            rows.append(sens_case(phi, "cell_length_2w", {"curve": str(alt_curve)}))
-        if config.dynamics.contact_rule == "stop":
-            rows.append(
-                sens_case(
-                    phi,
-                    "contact_rule_slide",
-                    {
-                        "dynamics.contact_rule": "slide",
-                        "run.max_steps": frictionless_cap,
-                    },
-                )
-            )
-        rows.append(
-            sens_case(
-                phi,
-                "dt_halved",
-                {
-                    "dynamics.max_step_fraction": frac / 2,
-                    "dynamics.dt": config.dynamics.dt / 2,
-                    "run.max_steps": 2 * preset.max_steps,
-                    "run.steady_window": 2 * config.run.steady_window,
-                },
-            )
-        )
+        labels = [label for p, label, _ in cases if p == phi]
         # whether the cap is late enough: the capped main runs continued to twice the cap
-        if any(_summary(f)["status"] != "steady" for f in base_folders):
-            rows.append(sens_case(phi, "step_cap_x2", {}, extend_to=2 * preset.max_steps))
-        sens_by_phi[phi] = [r for r in rows if r is not None]
+        extend = any(_summary(f)["status"] != "steady" for f in base_folders)
+        for label in labels + (["step_cap_x2"] if extend else []):
+            folders = case_folders(phi, label)
+            if existing_runs_only and not all(is_finished(f) for f in folders):
+                sens_not_run.append(f"`{label}` at φ = {phi:.2f}")
+                continue
+            if label == "step_cap_x2":
+                extend_runs(base_folders, folders, 2 * preset.max_steps, jobs)
+            sens_steps[phi][label] = _mean_steady_steps(folders)
+            rows.append(_sens_row(label, folders, d, lx_of[phi]))
+        sens_by_phi[phi] = rows
     delta_table = {
         phi: delta_sensitivity(
             [_final_positions(run_folder(main_runs, phi, s)) for s in sens_seeds],
