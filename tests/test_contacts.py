@@ -463,3 +463,50 @@ def test_stop_rule_input_check_finds_the_reach_and_refuses_non_finite_values():
         with pytest.raises(InputError, match="must be finite"):
             _check(p2, u2, 0.01, 1.0)
     assert _check(np.zeros((0, 2)), np.zeros((0, 2)), 0.01, 1.0)[2] == 0.0
+
+
+def test_centrality_correctors_save_interior_point_iterations_not_accuracy(monkeypatch):
+    """The interior point QPs of a loaded pile (the route forced there), solved with
+    Gondzio's correctors and without: the same minimiser to the solver tolerance, feasible,
+    in fewer iterations in total; a corrector never shortens the step to the boundary."""
+    import porenet.contacts.slide as slide
+
+    qps = []
+    real = slide._solve_qp_ipm
+
+    def capture(rows, g, *, tol, max_iter=60):
+        qps.append((rows, g.copy(), tol))
+        return real(rows, g, tol=tol, max_iter=max_iter)
+
+    monkeypatch.setattr(slide, "_solve_qp_ipm", capture)
+    monkeypatch.setattr(slide, "_BUDGET", 1)
+    monkeypatch.setattr(slide, "_POLISH", 1)
+    pos, dx, lx, yb = _pile(seed=4, nx=12, ny=8)
+    resolve_contacts(pos, dx, D, lx, yb, neighbours=NeighbourList(D, lx))
+    monkeypatch.setattr(slide, "_solve_qp_ipm", real)
+    assert qps and max(rows.nc for rows, _, _ in qps) > 100
+    its = {}
+    for k in (0, slide._CORRECTORS):
+        monkeypatch.setattr(slide, "_CORRECTORS", k)
+        its[k], sols = 0, []
+        for rows, g, tol in qps:
+            c, lam, n = real(rows, g, tol=tol)
+            assert c is not None and float((g - rows.a(c)).max()) <= 10 * tol
+            its[k] += n
+            sols.append(c)
+        if k == 0:
+            plain = sols
+    for a, b in zip(plain, sols, strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
+    assert its[slide._CORRECTORS] < its[0], its
+    # on a random iterate: the corrected direction's step is at least the plain one's
+    rng = np.random.default_rng(3)
+    rows, g, _ = max(qps, key=lambda q: q[0].nc)
+    m = rows.gram().toarray() + np.diag(rng.uniform(0.1, 10.0, rows.nc))
+    lam, s = rng.uniform(1e-3, 1.0, rows.nc), rng.uniform(1e-3, 1.0, rows.nc)
+    dl, ds = rng.normal(size=rows.nc), rng.normal(size=rows.nc)
+    alpha = min(slide._max_step(lam, dl), slide._max_step(s, ds))
+    dl2, ds2, alpha2 = slide._centrality_correctors(
+        lam, s, dl, ds, 0.1 * float(lam @ s) / rows.nc, lambda r: np.linalg.solve(m, r)
+    )
+    assert alpha2 >= alpha and alpha2 == min(slide._max_step(lam, dl2), slide._max_step(s, ds2))

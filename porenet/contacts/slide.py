@@ -836,7 +836,7 @@ def _solve_qp_ipm(
     With c = Aᵀλ the KKT system is AAᵀλ − s = g, λ ≥ 0, s ≥ 0, λ∘s = 0. Mehrotra's
     predictor–corrector steps solve (AAᵀ + diag(s/λ)) Δλ = rhs — SPD whatever the redundancy of
     the contacts, with a fixed sparsity pattern (one symbolic set-up, the diagonal refreshed per
-    iteration). Robust where the active-set Newton zig-zags (near-degenerate jammed piles) at
+    iteration) — with Gondzio's centrality correctors (:func:`_centrality_correctors`). Robust where the active-set Newton zig-zags (near-degenerate jammed piles) at
     the price of one factorisation per iteration (typically 15–30). Stops when the residual of
     AAᵀλ − s = g and the complementarity λ·s/nc are below ``tol``; returns ``(c, λ_S,
     iterations)`` with λ_S the multipliers of the rows with λ > s (zero elsewhere), c None when
@@ -901,10 +901,48 @@ def _solve_qp_ipm(
         except RuntimeError:
             return None, lam, it
         ds = (-rc - s * dl) / lam
-        step = 0.99 * min(_max_step(lam, dl), _max_step(s, ds))
+        try:
+            dl, ds, alpha = _centrality_correctors(lam, s, dl, ds, sigma * mu, solve)
+        except RuntimeError:
+            return None, lam, it
+        step = 0.99 * alpha
         lam = lam + step * dl
         s = s + step * ds
     return None, lam, max_iter
+
+
+#: Gondzio's multiple centrality correctors per interior point iteration (at most)
+_CORRECTORS = 2
+
+
+def _centrality_correctors(
+    lam: np.ndarray, s: np.ndarray, dl: np.ndarray, ds: np.ndarray, mu_target: float, solve
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Gondzio's multiple centrality correctors (Comput. Optim. Appl. 6, 137, 1996) on the
+    predictor–corrector direction (dl, ds): each asks for the products λ_i s_i at a longer
+    trial step α̃ = min(1, 1.5α + 0.1) to lie in [0.1, 10]·σμ (``mu_target``), the outliers
+    pulled in, with the factorisation already made (one solve), and is kept only if it
+    lengthens the step to the boundary by ≥ 1 %; at most :data:`_CORRECTORS`. In the
+    degenerate piles of the slide rule (contacts with no force and no gap) a few products
+    lag behind the others and cap the step: these iterations shrink μ by only ≈ 0.3–0.4 each
+    without correctors. Returns the direction and its largest step α ≤ 1."""
+    alpha = min(_max_step(lam, dl), _max_step(s, ds))
+    for _ in range(_CORRECTORS):
+        if alpha >= 1.0:
+            break
+        trial = min(1.0, 1.5 * alpha + 0.1)
+        v = (lam + trial * dl) * (s + trial * ds)
+        target = np.clip(v, 0.1 * mu_target, 10.0 * mu_target)
+        corr = np.maximum(target - v, -10.0 * mu_target)
+        # M Δλ − Δs = 0, s Δλ + λ Δs = corr
+        dl_c = solve(corr / lam)
+        ds_c = (corr - s * dl_c) / lam
+        dl_n, ds_n = dl + dl_c, ds + ds_c
+        alpha_n = min(_max_step(lam, dl_n), _max_step(s, ds_n))
+        if not alpha_n >= 1.01 * alpha:
+            break
+        dl, ds, alpha = dl_n, ds_n, alpha_n
+    return dl, ds, alpha
 
 
 def _solve(
