@@ -25,7 +25,13 @@ from pathlib import Path
 
 from porenet.errors import InputError, SolverError, require_int
 from porenet.io import check_output_dir, read_json, run_lock
-from porenet.params import MAX_INT, SimulationConfig, check_resources, load_config
+from porenet.params import (
+    MAX_INT,
+    SimulationConfig,
+    check_resources,
+    load_config,
+    memory_estimate,
+)
 
 #: most parallel processes ``--jobs`` accepts
 MAX_JOBS = 256
@@ -294,7 +300,8 @@ def run_sweep(
 
     Before anything runs: every task's configuration is validated, the output folder is
     checked (``out``, default the folder of each case the tasks belong to), the memory of
-    ``jobs`` simultaneous runs is estimated, and every existing run folder is verified
+    ``jobs`` simultaneous runs of the sweep's largest run is estimated, and every existing
+    run folder is verified
     (readable files, the same configuration as requested). Tasks with their own
     configuration (:class:`SweepTask`) run in the same pool, in the order given.
     """
@@ -307,8 +314,9 @@ def run_sweep(
     comm = mpi_comm()
     parallel = comm.Get_size() if comm is not None and comm.Get_size() > 1 else jobs
     if tasks:
+        # the largest run of the sweep (its cases may differ in grains and in step cap)
         check_resources(
-            max((task_config(config, t) for t in tasks), key=lambda c: c.network.nx),
+            max((task_config(config, t) for t in tasks), key=memory_estimate),
             runs=min(parallel, len(tasks)),
         )
     for t in tasks:

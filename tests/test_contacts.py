@@ -499,14 +499,37 @@ def test_centrality_correctors_save_interior_point_iterations_not_accuracy(monke
     for a, b in zip(plain, sols, strict=True):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
     assert its[slide._CORRECTORS] < its[0], its
-    # on a random iterate: the corrected direction's step is at least the plain one's
-    rng = np.random.default_rng(3)
-    rows, g, _ = max(qps, key=lambda q: q[0].nc)
-    m = rows.gram().toarray() + np.diag(rng.uniform(0.1, 10.0, rows.nc))
-    lam, s = rng.uniform(1e-3, 1.0, rows.nc), rng.uniform(1e-3, 1.0, rows.nc)
-    dl, ds = rng.normal(size=rows.nc), rng.normal(size=rows.nc)
-    alpha = min(slide._max_step(lam, dl), slide._max_step(s, ds))
-    dl2, ds2, alpha2 = slide._centrality_correctors(
-        lam, s, dl, ds, 0.1 * float(lam @ s) / rows.nc, lambda r: np.linalg.solve(m, r)
-    )
-    assert alpha2 >= alpha and alpha2 == min(slide._max_step(lam, dl2), slide._max_step(s, ds2))
+    # the corrections actually made (one corrector per iteration, recorded on the largest
+    # QP) solve the Newton system with r_p = 0 and the corrector's right-hand side: A Aᵀ Δλ_c
+    # = Δs_c and s Δλ_c + λ Δs_c = corr, and never shorten the step
+    monkeypatch.setattr(slide, "_CORRECTORS", 1)
+    calls = []
+    real_corr = slide._centrality_correctors
+
+    def record(lam, s, dl, ds, mu_target, solve):
+        out = real_corr(lam, s, dl, ds, mu_target, solve)
+        calls.append((lam, s, dl, ds, mu_target, out))
+        return out
+
+    monkeypatch.setattr(slide, "_centrality_correctors", record)
+    rows, g, tol = max(qps, key=lambda q: q[0].nc)
+    assert real(rows, g, tol=tol)[0] is not None
+    gram = rows.gram()
+    made = 0
+    for lam, s, dl, ds, mu_t, (dl2, ds2, alpha2) in calls:
+        alpha = min(slide._max_step(lam, dl), slide._max_step(s, ds))
+        assert alpha2 >= alpha
+        if alpha2 == alpha and np.array_equal(dl2, dl):
+            continue  # refused (or not tried)
+        made += 1
+        assert alpha2 >= 1.01 * alpha
+        trial = min(1.0, 1.5 * alpha + 0.1)
+        v = (lam + trial * dl) * (s + trial * ds)
+        corr = np.maximum(np.clip(v, 0.1 * mu_t, 10.0 * mu_t) - v, -10.0 * mu_t)
+        dlc, dsc = dl2 - dl, ds2 - ds
+        scale = float(np.abs(dsc).max())
+        assert float(np.abs(gram @ dlc - dsc).max()) <= 1e-8 * scale
+        np.testing.assert_allclose(
+            s * dlc + lam * dsc, corr, rtol=0, atol=1e-8 * np.abs(corr).max()
+        )
+    assert made >= 3, (made, len(calls))

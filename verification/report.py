@@ -560,7 +560,9 @@ SLOW_CASES = ("contact_rule_slide", "dt_halved", "line_push_project")
 def pool_order(cases: list[tuple[float, str, dict]]) -> list[tuple[float, str, dict]]:
     """The cases in the order their runs enter the one pool: longest expected first (the
     :data:`SLOW_CASES`, then the rest; higher porosities, which take more steps to settle,
-    first within each), so that no job is left alone with a long run at the end."""
+    first within each), so that no job is left alone with a long run at the end. The price:
+    an invocation stopped part-way has computed the slow cases first, so a page made then
+    from the finished runs (``--existing-runs-only``) lacks cheap rows rather than slow ones."""
 
     def key(case: tuple[float, str, dict]) -> tuple[int, float]:
         phi, label, _ = case
@@ -912,7 +914,7 @@ def build_report(
             if existing_runs_only and not all(is_finished(f) for f in folders):
                 sens_not_run.append(f"`{label}` at φ = {phi:.2f}")
                 continue
-            if label == "step_cap_x2":
+            if label == "step_cap_x2" and not existing_runs_only:
                 extend_runs(base_folders, folders, 2 * preset.max_steps, jobs)
             sens_steps[phi][label] = _mean_steady_steps(folders)
             rows.append(_sens_row(label, folders, d, lx_of[phi]))

@@ -834,9 +834,10 @@ def _solve_qp_ipm(
     """min ½|c|² subject to A c ≥ g by a primal–dual interior point method on the dual.
 
     With c = Aᵀλ the KKT system is AAᵀλ − s = g, λ ≥ 0, s ≥ 0, λ∘s = 0. Mehrotra's
-    predictor–corrector steps solve (AAᵀ + diag(s/λ)) Δλ = rhs — SPD whatever the redundancy of
-    the contacts, with a fixed sparsity pattern (one symbolic set-up, the diagonal refreshed per
-    iteration) — with Gondzio's centrality correctors (:func:`_centrality_correctors`). Robust where the active-set Newton zig-zags (near-degenerate jammed piles) at
+    predictor–corrector steps, with Gondzio's centrality correctors
+    (:func:`_centrality_correctors`), solve (AAᵀ + diag(s/λ)) Δλ = rhs — SPD whatever the
+    redundancy of the contacts, with a fixed sparsity pattern (one symbolic set-up, the
+    diagonal refreshed per iteration). Robust where the active-set Newton zig-zags (near-degenerate jammed piles) at
     the price of one factorisation per iteration (typically 15–30). Stops when the residual of
     AAᵀλ − s = g and the complementarity λ·s/nc are below ``tol``; returns ``(c, λ_S,
     iterations)`` with λ_S the multipliers of the rows with λ > s (zero elsewhere), c None when
@@ -928,7 +929,7 @@ def _centrality_correctors(
     without correctors. Returns the direction and its largest step α ≤ 1."""
     alpha = min(_max_step(lam, dl), _max_step(s, ds))
     for _ in range(_CORRECTORS):
-        if alpha >= 1.0:
+        if 1.01 * alpha > 1.0:  # no step can be lengthened by 1 % (α ≤ 1): spare the solve
             break
         trial = min(1.0, 1.5 * alpha + 0.1)
         v = (lam + trial * dl) * (s + trial * ds)
@@ -939,7 +940,8 @@ def _centrality_correctors(
         ds_c = (corr - s * dl_c) / lam
         dl_n, ds_n = dl + dl_c, ds + ds_c
         alpha_n = min(_max_step(lam, dl_n), _max_step(s, ds_n))
-        if not alpha_n >= 1.01 * alpha:
+        # (the step length ignores NaN entries: a non-finite correction is refused here)
+        if not (alpha_n >= 1.01 * alpha and np.isfinite(dl_n).all() and np.isfinite(ds_n).all()):
             break
         dl, ds, alpha = dl_n, ds_n, alpha_n
     return dl, ds, alpha
