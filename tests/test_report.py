@@ -458,3 +458,27 @@ def test_a_sweep_runs_tasks_of_several_configurations_in_one_pool(tmp_path):
         }
         again = run_sweep(cfg, tasks, jobs=jobs, stream=None)
         assert all(r.get("skipped") for r in again)
+
+
+def test_a_mixed_sweep_checks_the_memory_of_its_largest_run(tmp_path, monkeypatch):
+    """The memory check of a sweep whose cases differ in step cap takes the largest run,
+    whatever the order of the tasks, and refuses before anything is written."""
+    from porenet import params
+    from porenet.params import SimulationConfig
+    from porenet.sweep import run_sweep, tasks_for
+
+    cfg = SimulationConfig().with_overrides({"network.nx": 6, "network.ny": 6, "run.max_steps": 4})
+    long = cfg.with_overrides({"run.max_steps": 10**6})
+    need_long = params.memory_estimate(long)
+    # this machine has room for one short run's estimate but not for a long one's
+    monkeypatch.setattr(
+        params, "available_memory", lambda: 0.5 * (need_long + params.memory_estimate(cfg))
+    )
+    tasks = [
+        *tasks_for(tmp_path / "short", [0.6], 1),
+        *tasks_for(tmp_path / "long", [0.6], 1, config=long),
+    ]
+    for order in (tasks, tasks[::-1]):
+        with pytest.raises(InputError, match="run.max_steps = 1000000 would need about"):
+            run_sweep(cfg, order, jobs=1, stream=None)
+    assert not any(tmp_path.iterdir())
