@@ -38,6 +38,7 @@ bench: setup
 	$(PY) benchmarks/network_step.py
 	$(PY) benchmarks/network_step.py --profile
 	$(PY) benchmarks/pressure_floor.py
+	$(PY) benchmarks/cholesky_libraries.py
 	$(PY) benchmarks/pattern_cholesky.py
 
 # The main job: the reproducibility report (PRESET=quick by default, PRESET=paper for the paper's set-up).
