@@ -31,12 +31,10 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-import network_step as nb  # noqa: E402
-from pressure_floor import record  # noqa: E402
+from pressure_floor import phases, record  # noqa: E402
 from pressure_work_units import measure, write_results  # noqa: E402
 
 from porenet.cholesky import import_petsc  # noqa: E402
-from porenet.simulation import Simulation  # noqa: E402
 
 #: (factorisation package, ordering) pairs tried; cholmod orders by itself
 PACKAGES = (
@@ -101,15 +99,11 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--out", type=Path, default=HERE / "results" / "cholesky_libraries.json")
     args = ap.parse_args()
-    phases = (
-        ("free", Simulation(nb.config(40, 0.71, "stop")), 100),
-        ("late", nb.jammed_simulation("stop", nb.LATE), 20),
-    )
     rows = []
     print(
         f"{'phase':5s} {'factorisation':18s} {'entries':>8s} {'numeric ms':>10s} {'solve ms':>9s}"
     )
-    for label, sim, warmup in phases:
+    for label, sim, warmup in phases():
         (system,) = record(sim, warmup, 1)
         unit = measure(sim._solver._compiled, args.repeat)
         found = [

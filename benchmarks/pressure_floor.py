@@ -64,6 +64,15 @@ def system(sim: Simulation) -> dict:
     }
 
 
+def phases() -> tuple[tuple[str, Simulation, int], ...]:
+    """The two 40×40 states measured, as (label, simulation, steps before recording): the free
+    phase from the lattice at φ = 0.71 and the stored late φ = 0.80 state."""
+    return (
+        ("free", Simulation(nb.config(40, 0.71, "stop")), 100),
+        ("late", nb.jammed_simulation("stop", nb.LATE), 20),
+    )
+
+
 def record(sim: Simulation, warmup: int, steps: int) -> list[dict]:
     for _ in range(warmup):
         sim.step()
@@ -161,16 +170,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--out", type=Path, default=HERE / "results" / "pressure_floor.json")
     args = ap.parse_args()
-    phases = (
-        ("free", Simulation(nb.config(40, 0.71, "stop")), 100),
-        ("late", nb.jammed_simulation("stop", nb.LATE), 20),
-    )
     rows, costs = [], {}
     print(
         f"{'phase':5s} {'rtol':>6s} {'preconditioner':15s} {'its mean':>8s} {'max':>4s} "
         f"{'rank':>6s} {'ms/step':>8s}"
     )
-    for label, sim, warmup in phases:
+    for label, sim, warmup in phases():
         seq = record(sim, warmup, args.steps + 1)
         unit = measure(sim._solver._compiled, 20)
         it_ms = unit["iteration_ms"]
