@@ -301,9 +301,8 @@ def run_sweep(
     Before anything runs: every task's configuration is validated, the output folder is
     checked (``out``, default the folder of each case the tasks belong to), the memory of
     ``jobs`` simultaneous runs of the sweep's largest run is estimated, and every existing
-    run folder is verified
-    (readable files, the same configuration as requested). Tasks with their own
-    configuration (:class:`SweepTask`) run in the same pool, in the order given.
+    run folder is verified (readable files, the same configuration as requested). Tasks with
+    their own configuration (:class:`SweepTask`) run in the same pool, in the order given.
     """
     require_int("--jobs", jobs, 1, MAX_JOBS)
     for t in tasks:  # validate every configuration before starting anything

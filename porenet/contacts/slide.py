@@ -837,11 +837,12 @@ def _solve_qp_ipm(
     predictor–corrector steps, with Gondzio's centrality correctors
     (:func:`_centrality_correctors`), solve (AAᵀ + diag(s/λ)) Δλ = rhs — SPD whatever the
     redundancy of the contacts, with a fixed sparsity pattern (one symbolic set-up, the
-    diagonal refreshed per iteration). Robust where the active-set Newton zig-zags (near-degenerate jammed piles) at
-    the price of one factorisation per iteration (typically 15–30). Stops when the residual of
-    AAᵀλ − s = g and the complementarity λ·s/nc are below ``tol``; returns ``(c, λ_S,
-    iterations)`` with λ_S the multipliers of the rows with λ > s (zero elsewhere), c None when
-    the iteration cap is reached (an infeasible problem: λ grows without bound).
+    diagonal refreshed per iteration). Robust where the active-set Newton zig-zags
+    (near-degenerate jammed piles) at the price of one factorisation per iteration (typically
+    15–30). Stops when the residual of AAᵀλ − s = g and the complementarity λ·s/nc are below
+    ``tol``; returns ``(c, λ_S, iterations)`` with λ_S the multipliers of the rows with λ > s
+    (zero elsewhere), c None when the iteration cap is reached (an infeasible problem: λ grows
+    without bound).
     """
     nc = rows.nc
     scale = float(np.abs(g).max())
