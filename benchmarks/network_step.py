@@ -14,8 +14,9 @@ in the jammed phase (from ``benchmarks/data/jammed_40x40_phi057.npz``: a φ = 0.
 on the full re-triangulation path as a baseline; free and late phases also with the pressure
 solver of commit ``BASELINE_FLOW``, ``flow = "0b561ef"``; and, interleaved with the current code in
 chunks of 50 steps, the stop rule with the flow kernels of commit ``BASELINE_KERNELS`` in all
-three phases, which must give the same positions bit for bit, and with the pressure solver of
-``BASELINE_FLOW`` in the free and late phases), with the split per step
+three phases, which must give the same positions bit for bit, with the flow and line-push
+kernels of commit ``BASELINE_STEP`` in all three phases, bit for bit too, and with the pressure
+solver of ``BASELINE_FLOW`` in the free and late phases), with the split per step
 (triangulation, throats, pressure, drag, contacts, bookkeeping) and the contact step alone
 (one step's inputs replayed, so the rest of the step does not evict its data from the
 caches). ``--kernels``: the same three phases (stop rule), the time inside the compiled
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from pressure_solve import load_baseline
 
+import porenet.contacts.lines
 import porenet.flow
 import porenet.simulation as simulation
 import porenet.throats
@@ -55,6 +57,10 @@ BASELINE_FLOW = "0b561ef"
 #: the compiled flow kernels before their hot loops indexed with unsigned integers (issue 10,
 #: 2026-12-20): the same arithmetic, so the two runs must agree bit for bit
 BASELINE_KERNELS = "a8dee45"
+#: the code before the grid lookup of the curve's segments (``conductance_exponent``) and the
+#: push kernel that skips cells without a pushed grain (issue 10, 2026-12-23): the same
+#: arithmetic, so the two runs must agree bit for bit
+BASELINE_STEP = "65a6dea"
 #: modules that call the flow kernels (through their attribute ``_k``)
 KERNEL_USERS = (porenet.flow, porenet.throats)
 
@@ -233,6 +239,22 @@ def kernels_installer(kernels):
     return install
 
 
+def step_kernels_installer(commit: str):
+    """``install`` for :func:`interleaved`: the flow kernels and the line-push kernel of
+    ``commit`` as baseline."""
+    flow_install = kernels_installer(load_baseline(commit, "porenet/_flow_kernels.py"))
+    old_push = load_baseline(commit, "porenet/contacts/lines.py")._push_kernel
+    current_push = porenet.contacts.lines._push_kernel
+    for kernel in (old_push, current_push):  # compiled now: a free phase may push only later
+        kernel(np.zeros(1), np.zeros(1), np.zeros(1, np.int64), 1.0, 10.0, 0.0, 1.0)
+
+    def install(baseline: bool) -> None:
+        flow_install(baseline)
+        porenet.contacts.lines._push_kernel = old_push if baseline else current_push
+
+    return install
+
+
 def solver_installer(solver):
     """``install`` for :func:`interleaved`: the pressure solver class ``solver`` as baseline
     (a run keeps the solver it was built with)."""
@@ -289,6 +311,8 @@ def profile(steps: int) -> list[dict]:
             load_baseline(BASELINE_KERNELS, "porenet/_flow_kernels.py")
         )),
         (f"solver {BASELINE_FLOW}", ("free", "late"), solver_installer(baseline)),
+        (f"kernels {BASELINE_STEP}", ("free", "jammed", "late"),
+         step_kernels_installer(BASELINE_STEP)),
     ]  # fmt: skip
     for label, phases, install in comparisons:
         for phase in phases:

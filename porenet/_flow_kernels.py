@@ -734,18 +734,34 @@ def conductance_exponent(
     False as soon as a w/d is below ``lower`` (or NaN) or a length is not positive: the
     caller then takes the checked path, which raises the error."""
     nk = knots.shape[0]
+    # a uniform grid over [knots[0], knots[-1]) with the segment at each grid point: the
+    # lookup starts there and steps to the exact segment (a binary search over the knots cost
+    # most of this kernel; a third of the throats, touching grains, lie below knots[0])
+    x0 = knots[0]
+    x1 = knots[nk - 1]
+    nb = 4 * nk
+    inv_h = nb / (x1 - x0) if x1 > x0 else 0.0
+    start = np.empty(nb, np.int64)
+    lo = 0
+    for b in range(nb):
+        xb = x0 + b / inv_h if inv_h > 0.0 else x0
+        while lo < nk and knots[lo] <= xb:
+            lo += 1
+        start[b] = lo
     for t in range(w.shape[0]):
         xv = w[t] / d
         if not (xv >= lower and ln[t] > 0.0):
             return False
-        lo = 0
-        hi = nk
-        while lo < hi:  # first knot > xv
-            mid = (lo + hi) >> 1
-            if knots[mid] <= xv:
-                lo = mid + 1
-            else:
-                hi = mid
+        if xv < x0:
+            lo = 0
+        elif xv >= x1:
+            lo = nk
+        else:  # the first knot > xv, from the grid point at or below xv (either way exact)
+            lo = start[min(int((xv - x0) * inv_h), nb - 1)]
+            while lo > 0 and knots[lo - 1] > xv:
+                lo -= 1
+            while lo < nk and knots[lo] <= xv:
+                lo += 1
         seg[t] = lo
         dx = xv - base[lo]
         arg[t] = c0[lo] + dx * (c1[lo] + dx * (c2[lo] + dx * c3[lo]))

@@ -244,3 +244,34 @@ def test_a_layer_hanging_from_the_inlet_is_pushed_without_overlaps():
     # (the stored state itself, from the run-away, has a grain 3e-10 d past the outlet line)
     assert move.positions[:, 1].max() <= bounds[1] - 0.5 * d + 1e-9 * d
     assert move.positions[:, 1].min() >= bounds[0] + 0.5 * d - 1e-9 * d
+
+
+def test_the_push_kernel_is_its_reference_bit_for_bit_on_hanging_chains():
+    """The compiled push skips cells without a pushed grain and wraps the neighbour columns
+    without a division; neither may change a bit: on the 20×20 layer hanging from the inlet
+    (most grains pushed, chains across the periodic edge) and on dense random piles, pushed
+    by either line, the kernel equals the plain-numpy statement exactly."""
+    from pathlib import Path
+
+    z = np.load(Path(__file__).with_name("data") / "jammed_push_20x20.npz")
+    pos, dx, d, lx = z["positions"], z["dx"], float(z["diameter"]), float(z["lx"])
+    bounds = tuple(float(v) for v in z["y_bounds"])
+    t, _ = stop_fractions(pos, dx, d, lx, bounds)
+    end = pos + t[:, None] * dx
+    cases = [(end + [0.0, s * d], d, lx, bounds, "inlet") for s in (0.05, 0.3)]
+    cases += [(end - [0.0, 0.05 * d], d, lx, bounds, "outlet")]
+    rng = np.random.default_rng(7)
+    pile = _rsa(rng, 300, LX, BOUNDS)
+    cases += [
+        (pile + [0.0, 0.4], D, LX, BOUNDS, "inlet"),
+        (pile - [0.0, 0.4], D, LX, BOUNDS, "outlet"),
+    ]
+    pushed = []
+    for moved, diam, box, yb, line in cases:
+        a, na = push_from_line(moved, diam, box, yb, line)
+        b, nb = push_from_line_reference(moved, diam, box, yb, line)
+        np.testing.assert_array_equal(a, b)
+        assert na == nb
+        pushed.append(na)
+    assert pushed[0] > len(pos) // 2  # the chains: most of the layer is pushed
+    assert min(pushed) > 0

@@ -506,6 +506,33 @@ def test_conductance_kernel_covers_every_curve_rule():
         throat_conductance(w, np.r_[ln[:-1], 0.0], d, mu, curve)
 
 
+def test_conductance_segments_are_searchsorted_at_and_beside_every_knot():
+    """The kernel finds each w/d's segment from a uniform grid and steps to it: it must be
+    ``searchsorted(knots, w/d, 'right')`` exactly, at the knots, one ulp either side of them,
+    at the grid points and at random, on the shipped curve and on a curve of two knots."""
+    curve = PermeabilityCurve.load()
+    rng = np.random.default_rng(3)
+    d = 30e-6
+    knots, *coefficients = curve._segments
+    two_knots = (knots[[0, -1]], *(c[[0, 1, -1]] for c in coefficients))  # 3 segments
+    tables = [curve._segments, two_knots]
+    for knots, base, c0, c1, c2, c3 in tables:
+        nk = knots.size
+        grid = knots[0] + np.arange(4 * nk) * ((knots[-1] - knots[0]) / (4 * nk))
+        x = np.concatenate(
+            [knots, np.nextafter(knots, 0.0), np.nextafter(knots, 9.0), grid,
+             np.nextafter(grid, 0.0), np.nextafter(grid, 9.0), rng.uniform(1.0, 4.0, 4000)]
+        )  # fmt: skip
+        w = x * d
+        arg, seg = np.empty(w.size), np.empty(w.size, np.int64)
+        lower = 1.0 - 1e-6
+        ok = k.conductance_exponent(
+            w, np.ones(w.size), d, lower, knots, base, c0, c1, c2, c3, arg, seg
+        )
+        assert ok
+        np.testing.assert_array_equal(seg, np.searchsorted(knots, w / d, "right"))
+
+
 def networks(sim, seq):
     out = []
     for tri, pos, (y_out, y_in) in seq:

@@ -53,6 +53,8 @@ def _push_kernel(x, y, order, d, lx, yhi, cell):
         return ynew, 0
     ncx, ncy, _, cxs, cys, start, members = cell_grid(x, y, lx, cell)
     pushed = np.zeros(n, dtype=np.bool_)
+    # pushed grains per cell: most cells hold none (a grain is tested against pushed ones only)
+    cell_pushed = np.zeros(ncx * ncy, dtype=np.int64)
     n_pushed = 0
     lowest = math.inf  # lowest pushed centre so far
     d2 = d * d
@@ -62,28 +64,39 @@ def _push_kernel(x, y, order, d, lx, yhi, cell):
         if y[i] <= yhi and (n_pushed == 0 or y[i] < lowest - d):
             break  # this grain and every lower one are out of reach of every pushed grain
         yi = min(y[i], yhi)
-        for dyc in range(-1, 2):
-            cy = cys[i] + dyc
-            if cy < 0 or cy >= ncy:
-                continue
-            for k in range(ncol):
-                cx = (cxs[i] + k - 1) % ncx if ncx >= 3 else k
-                c = cy * ncx + cx
-                for r in range(start[c], start[c + 1]):
-                    j = members[r]
-                    if pushed[j]:
-                        rx = x[i] - x[j]
-                        rx -= lx * np.rint(rx / lx)
-                        if rx * rx < d2:
-                            # keep j's vertical lead: d's worth, or what it had if the pair
-                            # was already a round-off closer (a push never amplifies that)
-                            lead = min(math.sqrt(d2 - rx * rx), y[j] - y[i])
-                            lim = ynew[j] - lead
-                            if lim < yi:
-                                yi = lim
+        if n_pushed:
+            for dyc in range(-1, 2):
+                cy = cys[i] + dyc
+                if cy < 0 or cy >= ncy:
+                    continue
+                for k in range(ncol):
+                    if ncx >= 3:  # the neighbour column, wrapped (no integer division)
+                        cx = cxs[i] + k - 1
+                        if cx < 0:
+                            cx += ncx
+                        elif cx >= ncx:
+                            cx -= ncx
+                    else:
+                        cx = k
+                    c = cy * ncx + cx
+                    if cell_pushed[c] == 0:
+                        continue
+                    for r in range(start[c], start[c + 1]):
+                        j = members[r]
+                        if pushed[j]:
+                            rx = x[i] - x[j]
+                            rx -= lx * np.rint(rx / lx)
+                            if rx * rx < d2:
+                                # keep j's vertical lead: d's worth, or what it had if the
+                                # pair was already a round-off closer (a push never amplifies)
+                                lead = min(math.sqrt(d2 - rx * rx), y[j] - y[i])
+                                lim = ynew[j] - lead
+                                if lim < yi:
+                                    yi = lim
         if yi < y[i]:
             ynew[i] = yi
             pushed[i] = True
+            cell_pushed[cys[i] * ncx + cxs[i]] += 1
             n_pushed += 1
             if yi < lowest:
                 lowest = yi
