@@ -201,9 +201,11 @@ def test_neighbour_list_reuse_matches_fresh_search():
     sweeps = 0
     for _ in range(30):
         dx = rng.normal(size=pos.shape) * 0.04 * D
-        # a fresh list with the same solver routes (the only other state a list carries)
+        # a fresh list with the same solver routes and interior point starts (the only other
+        # state a list carries)
         fresh = NeighbourList(D, lx)
         fresh._routes = copy.deepcopy(nl._routes)
+        fresh._warm = copy.deepcopy(nl._warm)
         a = resolve_contacts(pos, dx, D, lx, (0.0, ly), neighbours=nl)
         b = resolve_contacts(pos, dx, D, lx, (0.0, ly), neighbours=fresh)
         assert np.array_equal(a.dx, b.dx)  # bit-identical (resume identity)
@@ -474,9 +476,9 @@ def test_centrality_correctors_save_interior_point_iterations_not_accuracy(monke
     qps = []
     real = slide._solve_qp_ipm
 
-    def capture(rows, g, *, tol, max_iter=60):
+    def capture(rows, g, *, tol, max_iter=60, lam0=None):
         qps.append((rows, g.copy(), tol))
-        return real(rows, g, tol=tol, max_iter=max_iter)
+        return real(rows, g, tol=tol, max_iter=max_iter)  # (cold: the correctors alone)
 
     monkeypatch.setattr(slide, "_solve_qp_ipm", capture)
     monkeypatch.setattr(slide, "_BUDGET", 1)
@@ -533,3 +535,64 @@ def test_centrality_correctors_save_interior_point_iterations_not_accuracy(monke
             s * dlc + lam * dsc, corr, rtol=0, atol=1e-8 * np.abs(corr).max()
         )
     assert made >= 3, (made, len(calls))
+
+
+def test_interior_point_warm_start_saves_iterations_not_accuracy(monkeypatch):
+    """A pile stepped with one NeighbourList (the route forced to the interior point method):
+    from the second step on, each projection's interior point method starts from the last
+    multipliers of the same rows. The displacements and velocities are those of cold starts
+    (a fresh list per step) to the solver tolerance, in fewer iterations; a warm start that
+    fails is retried cold; reset() restores the cold start's bits."""
+    import porenet.contacts.slide as slide
+
+    monkeypatch.setattr(slide, "_BUDGET", 1)
+    monkeypatch.setattr(slide, "_POLISH", 1)
+    its = {"warm": [], "cold": []}
+    real = slide._interior_point
+
+    def counted(rows, g, tol, max_iter, lam0):
+        out = real(rows, g, tol, max_iter, lam0)
+        its[which].append((lam0 is not None, out[2]))
+        return out
+
+    monkeypatch.setattr(slide, "_interior_point", counted)
+    pos, dx, lx, yb = _pile(seed=4, nx=12, ny=8)
+    rng = np.random.default_rng(2)
+    v = v0 = rng.normal(size=pos.shape)
+    dx0 = dx
+    run = NeighbourList(D, lx)
+    for _ in range(5):
+        out = {}
+        for which in ("warm", "cold"):
+            nl = run if which == "warm" else NeighbourList(D, lx)
+            res = resolve_contacts(pos, dx, D, lx, yb, neighbours=nl)
+            assert res.converged
+            vel = remove_approach_velocity(
+                v, pos + res.dx, res.pairs, res.normals, diameter=D, y_bounds=yb,
+                neighbours=nl,
+            )  # fmt: skip
+            out[which] = (res, vel)
+        np.testing.assert_allclose(out["warm"][0].dx, out["cold"][0].dx, rtol=0, atol=1e-8 * D)
+        np.testing.assert_allclose(out["warm"][1], out["cold"][1], rtol=0, atol=1e-8)
+        # the next step's problem is close to this one's, as in a run: the pile settles by
+        # this step's correction, the drag proposes nearly the same moves and velocities
+        pos = pos + out["cold"][0].dx
+        pos[:, 0] %= lx
+        dx = dx0 + rng.normal(size=pos.shape) * 1e-4 * D
+        v = v0 + rng.normal(size=pos.shape) * 1e-2
+    warm_starts = [n for started, n in its["warm"] if started]
+    assert len(warm_starts) >= 6 and not any(started for started, _ in its["cold"])
+    assert sum(n for _, n in its["warm"]) < sum(n for _, n in its["cold"]), its
+    # a failing warm start falls back to the cold one
+    monkeypatch.setattr(
+        slide, "_interior_point",
+        lambda rows, g, tol, max_iter, lam0: (None, g, max_iter) if lam0 is not None
+        else real(rows, g, tol, max_iter, lam0),
+    )  # fmt: skip
+    failing = resolve_contacts(pos, dx, D, lx, yb, neighbours=run)
+    cold = resolve_contacts(pos, dx, D, lx, yb, neighbours=NeighbourList(D, lx))
+    assert failing.converged and np.array_equal(failing.dx, cold.dx)
+    monkeypatch.setattr(slide, "_interior_point", real)
+    run.reset()
+    a = resolve_contacts(pos, dx, D, lx, yb, neighbours=run)
+    assert np.array_equal(a.dx, cold.dx)

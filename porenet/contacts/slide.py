@@ -79,6 +79,9 @@ _DENSE_MAX_IPM = 50
 #: while a run's projections of one kind go to the interior point method first, every this
 #: many calls the active-set solver is tried again (it is the cheaper one when it succeeds)
 _RETRY_EVERY = 25
+#: the interior point method started from the previous call's multipliers (scaled units, see
+#: ``_solve_qp_ipm``) shifts every λ and slack by this much into the interior
+_IPM_WARM_SHIFT = 1e-3
 
 
 @dataclass
@@ -144,8 +147,10 @@ class NeighbourList:
     run (e.g. at every checkpoint step). The results never depend on which pairs beyond d(1 + 0.05) the list holds.
 
     It also carries the run's QP solver routes (:class:`_Route`: a jammed pile goes to the
-    interior point method first), which change the results within the solver tolerance, so
-    the same rule applies: :meth:`reset` at the steps where a resumed run restarts.
+    interior point method first) and, always (whatever ``warm_start``), the multipliers of the
+    last projections as the starting point of the interior point method (kinds ``"x:ipm"`` and
+    ``"v:ipm"``); both change the results within the solver tolerance, so the same rule
+    applies: :meth:`reset` at the steps where a resumed run restarts.
     """
 
     def __init__(
@@ -177,9 +182,14 @@ class NeighbourList:
         """The QP solver route of the run's position (``"x"``) or velocity (``"v"``) projections."""
         return self._routes[kind]
 
+    def _kept(self, kind: str) -> bool:
+        """Whether multipliers of ``kind`` are carried: the interior point starts always, the
+        active-set solver's only with ``warm_start``."""
+        return self.warm_start or kind.endswith(":ipm")
+
     def _recall(self, kind: str, keys: np.ndarray) -> np.ndarray | None:
         """Stored multipliers of ``kind`` for the row ``keys`` (0 for unknown rows), or None."""
-        if not self.warm_start or kind not in self._warm:
+        if not self._kept(kind) or kind not in self._warm:
             return None
         k, lam = self._warm[kind]
         if k.size == 0:
@@ -188,7 +198,7 @@ class NeighbourList:
         return np.where(k[pos] == keys, lam[pos], 0.0)
 
     def _store(self, kind: str, keys: np.ndarray, lam: np.ndarray) -> None:
-        if self.warm_start:
+        if self._kept(kind):
             keep = lam > 0.0
             order = np.argsort(keys[keep], kind="stable")
             self._warm[kind] = (keys[keep][order], lam[keep][order])
@@ -385,7 +395,7 @@ def resolve_contacts(
                 newton_steps += 1
                 first = newton_steps == 1
                 keys = (grains, wi.astype(np.int64) * n + wj, n)
-                warm = neighbours if (first and neighbours.warm_start) else None
+                warm = neighbours if first else None
                 round_keys = _project_linearised(
                     p0,
                     st,
@@ -829,7 +839,12 @@ def _max_step(x: np.ndarray, dx: np.ndarray) -> float:
 
 
 def _solve_qp_ipm(
-    rows: _Rows, g: np.ndarray, *, tol: float, max_iter: int = 60
+    rows: _Rows,
+    g: np.ndarray,
+    *,
+    tol: float,
+    max_iter: int = 60,
+    lam0: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray, int]:
     """min ½|c|² subject to A c ≥ g by a primal–dual interior point method on the dual.
 
@@ -843,7 +858,25 @@ def _solve_qp_ipm(
     ``tol``; returns ``(c, λ_S, iterations)`` with λ_S the multipliers of the rows with λ > s
     (zero elsewhere), c None when the iteration cap is reached (an infeasible problem: λ grows
     without bound).
+
+    Start: λ = s = 1 (scaled by max|g|), or, with multipliers ``lam0`` of a similar problem
+    (the previous step's, by row), λ = lam0 + δ and s = max(AAᵀλ − g, 0) + δ, δ =
+    ``_IPM_WARM_SHIFT`` (scaled units): the piles change little from step to step, and this
+    start skips most of the iterations that reduce the residual (19.2 → 13.6 per QP on the
+    paper's φ = 0.71 slide trace; docs/dynamics.md §3c). A warm start that fails to converge
+    is retried cold, so the warm start never loses a solution the cold start finds.
     """
+    if lam0 is not None and lam0.any():
+        c, lam, its = _interior_point(rows, g, tol, max_iter, lam0)
+        if c is not None:
+            return c, lam, its
+    return _interior_point(rows, g, tol, max_iter, None)
+
+
+def _interior_point(
+    rows: _Rows, g: np.ndarray, tol: float, max_iter: int, lam0: np.ndarray | None
+) -> tuple[np.ndarray | None, np.ndarray, int]:
+    """The iterations of :func:`_solve_qp_ipm` from its cold or warm start."""
     nc = rows.nc
     scale = float(np.abs(g).max())
     if scale == 0.0:
@@ -864,8 +897,12 @@ def _solve_qp_ipm(
     def mv(x: np.ndarray) -> np.ndarray:
         return rows.a(rows.at(x))
 
-    lam = np.ones(nc)
-    s = np.ones(nc)
+    if lam0 is None:
+        lam = np.ones(nc)
+        s = np.ones(nc)
+    else:
+        lam = lam0 / scale + _IPM_WARM_SHIFT
+        s = np.maximum(mv(lam) - b, 0.0) + _IPM_WARM_SHIFT
     for it in range(1, max_iter + 1):
         rp = mv(lam) - s - b
         mu = float(lam @ s) / nc
@@ -955,6 +992,7 @@ def _solve(
     lam0: np.ndarray | None,
     active0: np.ndarray | None = None,
     route: _Route | None = None,
+    ipm_lam0: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The QP of a projection round: the active-set Newton solver with a small budget (it is
     fast when the active set settles quickly, and with a warm start); when that budget is spent,
@@ -962,11 +1000,13 @@ def _solve(
     interior point method found active (interior points leave degenerate rows — no force, no
     gap — open by √μ). With a ``route`` (:class:`_Route`) that says so, the interior point
     method alone (see there). Returns ``(c, λ)``, λ the interior point multipliers of its
-    active rows after an unpolished interior point solve; ``(None, None)`` when all failed."""
+    active rows after an unpolished interior point solve; ``(None, None)`` when all failed.
+    ``lam0`` starts the active-set solver, ``ipm_lam0`` the interior point method (either
+    may be None: a cold start)."""
     if route is not None and route.ipm_first:
         route.calls += 1
         if route.calls % _RETRY_EVERY:
-            c, lam = _solve_ipm_polished(rows, g, tol, route)
+            c, lam = _solve_ipm_polished(rows, g, tol, route, ipm_lam0)
             if c is not None:
                 return c, lam
     c, lam, _ = _solve_qp(rows, g, tol=tol, lam0=lam0, active0=active0)
@@ -978,16 +1018,20 @@ def _solve(
         route.ipm_first, route.calls = True, 0
     if route is not None:
         route.polish = True
-    return _solve_ipm_polished(rows, g, tol, route)
+    return _solve_ipm_polished(rows, g, tol, route, ipm_lam0)
 
 
 def _solve_ipm_polished(
-    rows: _Rows, g: np.ndarray, tol: float, route: _Route | None
+    rows: _Rows,
+    g: np.ndarray,
+    tol: float,
+    route: _Route | None,
+    lam0: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The interior point method, then the polish by the active-set solver (cheap: its
-    Newton matrices are numeric refactorisations of the interior point pattern), unless the
-    ``route`` says the last polish failed."""
-    c, lam_ipm, _ = _solve_qp_ipm(rows, g, tol=tol)
+    """The interior point method (started from ``lam0`` if given), then the polish by the
+    active-set solver (cheap: its Newton matrices are numeric refactorisations of the
+    interior point pattern), unless the ``route`` says the last polish failed."""
+    c, lam_ipm, _ = _solve_qp_ipm(rows, g, tol=tol, lam0=lam0)
     if c is None:
         return None, None
     if route is None or route.polish:
@@ -1026,8 +1070,8 @@ def _project_linearised(
     masses, pinned grains fixed) under them with :func:`_solve`. The half-plane n·s ≥ t lies
     inside the set |s| ≥ t (|s| ≥ n·s for a unit n), so the result is admissible for every pair
     of the working set.
-    ``keys`` = (global grain ids, pair keys i·N + j, N) name the rows for the warm start kept in
-    ``warm`` (a :class:`NeighbourList` with ``warm_start``, or None). Returns the pair keys of
+    ``keys`` = (global grain ids, pair keys i·N + j, N) name the rows for the warm starts kept
+    in ``warm`` (the run's :class:`NeighbourList`, or None: cold starts). Returns the pair keys of
     the rows that carried a positive multiplier, or None (``st`` unchanged) when the QP solver failed.
     """
     ng = p0.shape[0]
@@ -1051,12 +1095,15 @@ def _project_linearised(
     g = np.concatenate((gp / d, (ylo - q[wl, 1]) / d, (q[wh, 1] - yhi) / d))
     grains, gi_gj, n = keys
     row_keys = np.concatenate((gi_gj, n * n + 2 * grains[wl], n * n + 2 * grains[wh] + 1))
-    lam0 = warm._recall("x", row_keys) if warm is not None else None
-    c, lam = _solve(rows, g, 1e-11, lam0, route=route)
+    lam0 = ipm0 = None
+    if warm is not None:
+        lam0, ipm0 = warm._recall("x", row_keys), warm._recall("x:ipm", row_keys)
+    c, lam = _solve(rows, g, 1e-11, lam0, route=route, ipm_lam0=ipm0)
     if c is None:
         return None
     if warm is not None and lam is not None:
         warm._store("x", row_keys, lam)
+        warm._store("x:ipm", row_keys, lam)
     st += c.reshape(ng, 2) * d
     assert lam is not None  # _solve gives multipliers with every solution
     return gi_gj[lam[: li.size] > 0.0]
@@ -1178,15 +1225,18 @@ def remove_approach_velocity(
     row_keys = np.concatenate(
         (i.astype(np.int64) * n + j, n * n + 2 * grains[wl], n * n + 2 * grains[wh] + 1)
     )
-    warm = neighbours if neighbours is not None and neighbours.warm_start else None
-    lam0 = warm._recall("v", row_keys) if warm is not None else None
+    warm = neighbours
+    lam0 = ipm0 = None
+    if warm is not None:
+        lam0, ipm0 = warm._recall("v", row_keys), warm._recall("v:ipm", row_keys)
     active0 = None
     if guess is not None:
         active0 = np.concatenate((guess, np.zeros(wl.size + wh.size, dtype=bool)))
     route = neighbours.route("v") if neighbours is not None else None
-    c, lam = _solve(rows, g, 1e-12, lam0, active0, route)
+    c, lam = _solve(rows, g, 1e-12, lam0, active0, route, ipm0)
     if c is not None and lam is not None and warm is not None:
         warm._store("v", row_keys, lam)
+        warm._store("v:ipm", row_keys, lam)
     if c is not None:
         vel[grains] = (v0 + c.reshape(-1, 2)) * speed
         walls(vel)
