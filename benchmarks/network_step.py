@@ -27,6 +27,7 @@ printed and stored in benchmarks/results/*.json.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -152,7 +153,11 @@ def _line(label: str, r: dict) -> str:
 
 
 def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
-    """ms of one contact step, its inputs captured from the next step and replayed alone."""
+    """ms of one contact step, its inputs captured from the next step and replayed alone.
+
+    The run's neighbour list is put back to its state before the step for every replay: it
+    carries the interior point starts of the slide rule, which a replay of the same step
+    would otherwise take from that very problem's solution."""
     captured = {}
     real = simulation.contact_step
 
@@ -166,11 +171,16 @@ def contact_step_alone(sim: Simulation, repeats: int = 500) -> float:
     finally:
         simulation.contact_step = real
     args = captured["args"]
+    nl = sim.neighbours
+    state = copy.deepcopy((nl._warm, nl._routes))
     real(*args)
-    t0 = time.perf_counter()
+    elapsed = 0.0
     for _ in range(repeats):
+        nl._warm, nl._routes = copy.deepcopy(state)
+        t0 = time.perf_counter()
         real(*args)
-    return (time.perf_counter() - t0) / repeats * 1e3
+        elapsed += time.perf_counter() - t0
+    return elapsed / repeats * 1e3
 
 
 def interleaved(phase: str, steps: int, label: str, install, chunk: int = 50) -> list[dict]:

@@ -741,6 +741,8 @@ def conductance_exponent(
     x1 = knots[nk - 1]
     nb = 4 * nk
     inv_h = nb / (x1 - x0) if x1 > x0 else 0.0
+    if not inv_h < np.inf:  # (knots a subnormal apart: start every search at knots[0])
+        inv_h = 0.0
     start = np.empty(nb, np.int64)
     lo = 0
     for b in range(nb):

@@ -589,10 +589,13 @@ def test_interior_point_warm_start_saves_iterations_not_accuracy(monkeypatch):
         lambda rows, g, tol, max_iter, lam0: (None, g, max_iter) if lam0 is not None
         else real(rows, g, tol, max_iter, lam0),
     )  # fmt: skip
+    fresh = NeighbourList(D, lx)
+    fresh._routes = copy.deepcopy(run._routes)  # (the same route, polish included)
     failing = resolve_contacts(pos, dx, D, lx, yb, neighbours=run)
-    cold = resolve_contacts(pos, dx, D, lx, yb, neighbours=NeighbourList(D, lx))
+    cold = resolve_contacts(pos, dx, D, lx, yb, neighbours=fresh)
     assert failing.converged and np.array_equal(failing.dx, cold.dx)
     monkeypatch.setattr(slide, "_interior_point", real)
     run.reset()
     a = resolve_contacts(pos, dx, D, lx, yb, neighbours=run)
-    assert np.array_equal(a.dx, cold.dx)
+    b = resolve_contacts(pos, dx, D, lx, yb, neighbours=NeighbourList(D, lx))
+    assert np.array_equal(a.dx, b.dx)

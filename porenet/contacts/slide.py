@@ -1147,8 +1147,9 @@ def remove_approach_velocity(
     contacts still approaching faster than ``rtol``·max|v| are stopped (v = 0) until none is,
     so on return no contact approaches by more than that tolerance and no grain moves into a
     wall. Tangential (sliding) velocities are untouched except through this fallback.
-    ``neighbours``: a :class:`NeighbourList` with ``warm_start`` to carry the impulses from call
-    to call (see there); without it every call starts cold. ``guess`` (K,) bool: the contacts
+    ``neighbours``: the run's :class:`NeighbourList`, which carries the impulses from call to
+    call as the interior point method's start (and, with ``warm_start``, the active-set
+    solver's; see there); without it every call starts cold. ``guess`` (K,) bool: the contacts
     expected to carry an impulse (e.g. :attr:`ContactResult.loaded`); the QP's first Newton
     matrix includes them, which saves refactorisations. It changes the cost, not the answer
     (to the solver tolerance).
