@@ -147,10 +147,10 @@ class NeighbourList:
     run (e.g. at every checkpoint step). The results never depend on which pairs beyond d(1 + 0.05) the list holds.
 
     It also carries the run's QP solver routes (:class:`_Route`: a jammed pile goes to the
-    interior point method first) and, always (whatever ``warm_start``), the multipliers of the
-    last projections as the starting point of the interior point method (kinds ``"x:ipm"`` and
-    ``"v:ipm"``); both change the results within the solver tolerance, so the same rule
-    applies: :meth:`reset` at the steps where a resumed run restarts.
+    interior point method first) and, always, the multipliers of the last projections: the
+    interior point method starts from them whatever ``warm_start`` (the active-set solver only
+    with it); both change the results within the solver tolerance, so the same rule applies:
+    :meth:`reset` at the steps where a resumed run restarts.
     """
 
     def __init__(
@@ -182,14 +182,15 @@ class NeighbourList:
         """The QP solver route of the run's position (``"x"``) or velocity (``"v"``) projections."""
         return self._routes[kind]
 
-    def _kept(self, kind: str) -> bool:
-        """Whether multipliers of ``kind`` are carried: the interior point starts always, the
-        active-set solver's only with ``warm_start``."""
-        return self.warm_start or kind.endswith(":ipm")
+    def _recall(self, kind: str, keys: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Stored multipliers of ``kind`` for the row ``keys`` (0 for unknown rows) as the
+        starts ``(active-set solver, interior point method)``: the first only with
+        ``warm_start``; None where there is nothing to start from."""
+        lam = self._stored(kind, keys)
+        return (lam if self.warm_start else None), lam
 
-    def _recall(self, kind: str, keys: np.ndarray) -> np.ndarray | None:
-        """Stored multipliers of ``kind`` for the row ``keys`` (0 for unknown rows), or None."""
-        if not self._kept(kind) or kind not in self._warm:
+    def _stored(self, kind: str, keys: np.ndarray) -> np.ndarray | None:
+        if kind not in self._warm:
             return None
         k, lam = self._warm[kind]
         if k.size == 0:
@@ -198,10 +199,9 @@ class NeighbourList:
         return np.where(k[pos] == keys, lam[pos], 0.0)
 
     def _store(self, kind: str, keys: np.ndarray, lam: np.ndarray) -> None:
-        if self._kept(kind):
-            keep = lam > 0.0
-            order = np.argsort(keys[keep], kind="stable")
-            self._warm[kind] = (keys[keep][order], lam[keep][order])
+        keep = lam > 0.0
+        order = np.argsort(keys[keep], kind="stable")
+        self._warm[kind] = (keys[keep][order], lam[keep][order])
 
     def candidates(
         self, positions: np.ndarray, reach: float
@@ -1097,13 +1097,12 @@ def _project_linearised(
     row_keys = np.concatenate((gi_gj, n * n + 2 * grains[wl], n * n + 2 * grains[wh] + 1))
     lam0 = ipm0 = None
     if warm is not None:
-        lam0, ipm0 = warm._recall("x", row_keys), warm._recall("x:ipm", row_keys)
+        lam0, ipm0 = warm._recall("x", row_keys)
     c, lam = _solve(rows, g, 1e-11, lam0, route=route, ipm_lam0=ipm0)
     if c is None:
         return None
     if warm is not None and lam is not None:
         warm._store("x", row_keys, lam)
-        warm._store("x:ipm", row_keys, lam)
     st += c.reshape(ng, 2) * d
     assert lam is not None  # _solve gives multipliers with every solution
     return gi_gj[lam[: li.size] > 0.0]
@@ -1229,7 +1228,7 @@ def remove_approach_velocity(
     warm = neighbours
     lam0 = ipm0 = None
     if warm is not None:
-        lam0, ipm0 = warm._recall("v", row_keys), warm._recall("v:ipm", row_keys)
+        lam0, ipm0 = warm._recall("v", row_keys)
     active0 = None
     if guess is not None:
         active0 = np.concatenate((guess, np.zeros(wl.size + wh.size, dtype=bool)))
@@ -1237,7 +1236,6 @@ def remove_approach_velocity(
     c, lam = _solve(rows, g, 1e-12, lam0, active0, route, ipm0)
     if c is not None and lam is not None and warm is not None:
         warm._store("v", row_keys, lam)
-        warm._store("v:ipm", row_keys, lam)
     if c is not None:
         vel[grains] = (v0 + c.reshape(-1, 2)) * speed
         walls(vel)
