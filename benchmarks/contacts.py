@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/contacts.py capture CHECKPOINT_DIR --steps 50 --trace T.npz
     # 2. replay them (timing, admissibility, agreement with another implementation)
     .venv/bin/python benchmarks/contacts.py replay T.npz [--module /path/to/other_contacts.py] \
-        [--json benchmarks/results/contacts.json --label NAME]
+        [--petsc-cholesky] [--json benchmarks/results/contacts.json --label NAME]
     # or step a checkpoint and report ms per step of the dynamics part
     .venv/bin/python benchmarks/contacts.py step CHECKPOINT_DIR --steps 50 [--module OTHER.py]
 
@@ -123,12 +123,19 @@ def replay(
     warm: bool,
     json_path: str | None = None,
     label: str | None = None,
+    petsc_cholesky: bool = False,
 ) -> None:
     tr = dict(np.load(trace))
     n = int(tr["n_calls"])
     mods = [("current" + (" (warm start)" if warm else ""), contacts)]
     if module:
-        mods.append((module, _module(module)))
+        other = _module(module)
+        if petsc_cholesky:  # the interior point method's Cholesky before 2026-12-23
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from pattern_cholesky import PetscPatternCholesky
+
+            other.PatternCholesky = PetscPatternCholesky
+        mods.append((module, other))
     results = {}
     record: dict = {
         "trace": label or Path(trace).name,
@@ -137,9 +144,14 @@ def replay(
         "repeat": repeat,
         "ms_per_step": {},
     }
+    best: dict[str, tuple[float, float]] = {}
+    for _ in range(repeat):  # the implementations interleaved: the machine's speed drifts
+        for name, mod in mods:
+            t_rc, t_rv, results[name], nc = _replay(mod, tr, 1, warm and mod is contacts)
+            rc0, rv0 = best.get(name, (np.inf, np.inf))
+            best[name] = (min(rc0, t_rc), min(rv0, t_rv))
     for name, mod in mods:
-        t_rc, t_rv, outs, nc = _replay(mod, tr, repeat, warm and mod is contacts)
-        results[name] = outs
+        t_rc, t_rv = best[name]
         record["contacts_per_step"] = nc / n
         record["ms_per_step"][name if mod is contacts else "other"] = {
             "resolve_contacts": t_rc / n * 1e3,
@@ -158,7 +170,7 @@ def replay(
         vs = max(float(np.abs(tr[f"{k}_v"]).max()) for k in range(n))
         dv = max(float(np.abs(x[1] - y[1]).max()) for x, y in zip(a, b, strict=True))
         print(f"max |dx_current - dx_other| = {ddx / d:.3g} d; max |v diff| = {dv / vs:.3g} max|v|")
-        record["other_module"] = Path(module).name
+        record["other_module"] = Path(module).name + (" (PETSc Cholesky)" if petsc_cholesky else "")
         record["speed_up"] = (
             record["ms_per_step"]["other"]["total"] / record["ms_per_step"][mods[0][0]]["total"]
         )
@@ -226,6 +238,12 @@ def main() -> None:
         "--json", help="append the timings to this JSON list (e.g. results/contacts.json)"
     )
     r.add_argument("--label", help="name of the trace in the JSON (default: its file name)")
+    r.add_argument(
+        "--petsc-cholesky",
+        action="store_true",
+        help="the --module's interior point method uses PETSc's Cholesky (the code before "
+        "2026-12-23, benchmarks/pattern_cholesky.py)",
+    )
     s = sub.add_parser("step")
     s.add_argument("run_dir")
     s.add_argument("--steps", type=int, default=50)
@@ -234,7 +252,10 @@ def main() -> None:
     if args.cmd == "capture":
         capture(args.run_dir, args.steps, args.trace)
     elif args.cmd == "replay":
-        replay(args.trace, args.module, args.repeat, args.warm, args.json, args.label)
+        replay(
+            args.trace, args.module, args.repeat, args.warm, args.json, args.label,
+            args.petsc_cholesky,
+        )  # fmt: skip
     else:
         step(args.run_dir, args.steps, args.module)
 

@@ -1,24 +1,25 @@
 """Repeated sparse Cholesky factorisations of SPD matrices that share one sparsity pattern.
 
 The interior point method of the contact projection (:mod:`porenet.contacts`) factorises
-M + diag(d_k) for 15–30 diagonals d_k with M fixed: the pattern never changes, so the
+M + diag(d_k) for 10–30 diagonals d_k with M fixed: the pattern never changes, so the
 fill-reducing ordering and the symbolic factorisation are done once and every further
-factorisation is numeric only. SuperLU (``scipy.sparse.linalg.splu``) cannot keep its symbolic
-work between calls; PETSc's own Cholesky (``PCCHOLESKY``, the factorisation the pressure solve
-uses as its preconditioner) does, on the Debian and the PyPI-wheel PETSc alike. PETSc performs
-the numeric factorisation lazily, at the first solve after :meth:`PatternCholesky.factor`.
-Measured on a 2159-row jammed-pile matrix: 0.42 ms per factorisation and solve against 2.4 ms
-for SuperLU (``docs/dynamics.md``).
+factorisation is numeric only. Both are the compiled simplicial (up-looking) Cholesky of the
+pressure solve (:mod:`porenet._flow_kernels`), with the same approximate minimum degree ordering
+(:class:`porenet.flow.FillReducingOrdering`). Until 2026-12-23 this was PETSc's own Cholesky
+(``PCCHOLESKY``, quotient minimum degree); replayed on the paper's φ = 0.71 slide-rule trace,
+the kernels make a step ≈ 20 % cheaper (``benchmarks/pattern_cholesky.py``, docs/dynamics.md).
 
 Units: none (pure linear algebra).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 
+from porenet import _flow_kernels as _k
 from porenet.errors import InputError
 
 __all__ = ["PatternCholesky", "import_petsc"]
@@ -45,47 +46,68 @@ def import_petsc() -> Any:
     return PETSc
 
 
+@functools.cache
+def _ordering() -> Any:
+    """The fill-reducing ordering (looked up once: it probes PETSc for AMD, ≈ 0.5 ms)."""
+    from porenet.flow import FillReducingOrdering  # (porenet.flow imports this module)
+
+    return FillReducingOrdering()
+
+
 class PatternCholesky:
     """Cholesky factorisations A = LLᵀ of SPD n×n matrices with one CSR pattern.
 
-    ``indptr``/``indices``: the CSR (= CSC, the matrices are symmetric) pattern with sorted
-    column indices, the full matrix (both triangles). :meth:`factor` takes the values in that
-    pattern; the first call orders and analyses, later calls refactorise numerically.
-    :meth:`solve` solves with the last factorisation. A zero pivot raises ``RuntimeError``, in
-    :meth:`solve` (where PETSc factorises) or :meth:`factor`; PETSc's factorisation is an
-    LDLᵀ without pivoting, so it does not check positivity: pass SPD matrices. Call
-    :meth:`close` (or let the object be collected) to free the PETSc objects.
+    ``indptr``/``indices``: the CSR (= CSC, the matrices are symmetric) pattern of the full
+    matrix (both triangles, every diagonal entry stored). Made once per pattern: the ordering
+    (AMD of the pattern's graph), the map from the pattern's entries to the permuted upper
+    triangle and the symbolic analysis. :meth:`factor` takes the values in the pattern's order
+    and factorises numerically; :meth:`solve` solves with the last factorisation. A pivot that
+    is not positive (the matrix is not SPD to rounding) raises ``RuntimeError`` in
+    :meth:`factor`.
     """
 
     def __init__(self, indptr: np.ndarray, indices: np.ndarray) -> None:
-        PETSc = import_petsc()
-        self._petsc = PETSc
-        it = PETSc.IntType
-        self.n = int(len(indptr) - 1)
-        self._indptr = np.ascontiguousarray(indptr, dtype=it)
-        self._indices = np.ascontiguousarray(indices, dtype=it)
-        self._vals = np.zeros(len(indices), dtype=PETSc.ScalarType)
-        self._mat = PETSc.Mat().createAIJWithArrays(
-            (self.n, self.n), (self._indptr, self._indices, self._vals), comm=PETSc.COMM_SELF
+        indptr = np.asarray(indptr, dtype=np.int64)
+        indices = np.asarray(indices, dtype=np.int64)
+        n = self.n = int(indptr.size - 1)
+        if n < 0 or indptr[0] != 0 or indptr[-1] != indices.size or (np.diff(indptr) < 0).any():
+            raise InputError("PatternCholesky needs a CSR pattern (indptr from 0 to len(indices))")
+        if indices.size and (indices.min() < 0 or indices.max() >= n):
+            raise InputError(f"PatternCholesky: column indices must lie in [0, {n})")
+        row = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
+        if np.count_nonzero(row == indices) != n:
+            raise InputError("PatternCholesky needs every diagonal entry in the pattern")
+        upper = row < indices
+        if n:
+            self.perm = np.asarray(_ordering()(n, row[upper], indices[upper]), dtype=np.int64)
+        else:
+            self.perm = np.zeros(0, dtype=np.int64)
+        pinv = np.empty(n, dtype=np.int64)
+        pinv[self.perm] = np.arange(n)
+        # the entries of upper(P A Pᵀ) in CSC order, as positions in the pattern
+        pr, pc = pinv[row], pinv[indices]
+        keep = np.flatnonzero(pr <= pc)
+        order = np.lexsort((pr[keep], pc[keep]))
+        self._source = keep[order]
+        self._ci = pr[self._source]
+        self._cp = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(pc[self._source], minlength=n), out=self._cp[1:])
+        self._cx = np.empty(self._source.size)
+        self._nnz = indices.size
+        i8 = np.int64
+        self._parent = np.empty(n, i8)
+        self._lp = np.empty(n + 1, i8)
+        self._work = np.empty((3, max(2 * n, 1)), i8)
+        lnz, flops = _k.symbolic_cholesky(
+            self._cp, self._ci, self._parent, np.empty(n, i8), self._lp, self._work[0]
         )
-        self._mat.assemble()
-        self._shares_values = self._reads_value_array()
-        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-        ksp.setType("preonly")
-        pc = ksp.getPC()
-        pc.setType("cholesky")
-        pc.setFactorSolverType("petsc")
-        # quotient minimum degree: the least fill of PETSc's orderings on the jammed-pile
-        # matrices (2159 rows: 18.8k entries against 24.9k for nested dissection, 0.42 against
-        # 0.54 ms per factorisation and solve)
-        pc.setFactorOrdering("qmd")
-        # no zero-pivot threshold (PETSc's default, ~1e-12 absolute, rejects the tiny but
-        # legitimate pivots of the nearly singular interior point matrices; SuperLU accepts
-        # them too): only an exact zero fails
-        pc.setFactorPivot(zeropivot=1e-300)
-        ksp.setOperators(self._mat)
-        self._ksp = ksp
-        self._b, self._x = self._mat.createVecs()
+        #: entries of L and multiply-adds of a numeric factorisation (Σ colcount²)
+        self.factor_entries, self.flops = int(lnz), float(flops)
+        self._li = np.empty(self.factor_entries, np.int32)
+        self._lx = np.empty(self.factor_entries)
+        self._x = np.empty(n)
+        self._dinv = np.empty(n)
+        self._y = np.empty(n)
         self._factored = False
         #: counts the factorisations: a caller that keeps several value sets compares it with
         #: the number :meth:`factor` returned to know whether its own is the current one
@@ -95,64 +117,33 @@ class PatternCholesky:
         """Factorise the matrix with values ``data`` (in the pattern's order); returns the new
         :attr:`version`."""
         values = np.asarray(data, dtype=float)
-        if values.shape != self._vals.shape:
+        if values.shape != (self._nnz,):
             raise InputError(
-                f"factor() needs {self._vals.size} values (one per pattern entry), got "
-                f"{values.shape}"
+                f"factor() needs {self._nnz} values (one per pattern entry), got {values.shape}"
             )
-        if self._shares_values:
-            # the matrix reads our value array: write it and tell PETSc the values changed
-            # (setValuesCSR walks the pattern again: 0.2 of the 1.5–1.7 ms of an interior
-            # point iteration on 2 800–2 950-row jammed-pile matrices; same factor bits)
-            self._vals[...] = values
-            self._mat.stateIncrease()
-        else:
-            self._mat.setValuesCSR(self._indptr, self._indices, values)
-        self._mat.assemble()
+        np.take(values, self._source, out=self._cx)
+        n, w = self.n, self._work
         self._factored = False
-        try:
-            self._ksp.setUp()
-        except self._petsc.Error as exc:
-            raise RuntimeError(f"Cholesky factorisation failed: {exc}") from None
-        pc = self._ksp.getPC()
-        # petsc4py < 3.19 has no getFailedReason: there the failure shows in solve()
-        if hasattr(pc, "getFailedReason") and pc.getFailedReason() != 0:
-            raise RuntimeError("Cholesky factorisation failed: zero or negative pivot")
+        status = _k.numeric_cholesky(
+            self._cp, self._ci, self._cx, self._parent, self._lp, self._li, self._lx, self._x,
+            w[0, :n], w[1, :n], w[2, :n],
+        )  # fmt: skip
+        if status:
+            raise RuntimeError(
+                f"Cholesky factorisation failed at pivot {status - 1} of {n} (not positive)"
+            )
+        _k.inverse_diagonal(self._lp, self._lx, self._dinv)
         self._factored = True
         self.version += 1
         return self.version
-
-    def _reads_value_array(self) -> bool:
-        """Whether the PETSc matrix works on ``self._vals`` itself (MatCreateSeqAIJWithArrays
-        does not copy; probed, not assumed, so that a PETSc that copies still gets its values
-        through setValuesCSR)."""
-        if not self._vals.size:
-            return False
-        row = int(np.searchsorted(self._indptr, 0, side="right") - 1)
-        col = int(self._indices[0])
-        self._vals[0] = 1.0
-        self._mat.stateIncrease()
-        shared = self._mat.getValue(row, col) == 1.0
-        self._vals[0] = 0.0
-        self._mat.stateIncrease()
-        return bool(shared and self._mat.getValue(row, col) == 0.0)
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """x with A x = ``rhs`` for the last factorised A."""
         if not self._factored:
             raise RuntimeError("PatternCholesky.solve before a successful factor()")
-        self._b.setArray(rhs)
-        self._ksp.solve(self._b, self._x)
-        if self._ksp.getConvergedReason() < 0:
-            raise RuntimeError("Cholesky solve failed (a failed factorisation)")
-        return self._x.getArray().copy()
-
-    def close(self) -> None:
-        for obj in (self._ksp, self._mat, self._b, self._x):
-            obj.destroy()
-
-    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
-        try:
-            self.close()
-        except Exception:
-            pass
+        b = np.ascontiguousarray(rhs, dtype=np.float64)
+        if b.shape != (self.n,):
+            raise InputError(f"solve() needs a right-hand side of shape ({self.n},), got {b.shape}")
+        x = np.empty(self.n)
+        _k.cholesky_solve(self._lp, self._li, self._lx, self._dinv, self.perm, b, x, self._y)
+        return x

@@ -34,7 +34,6 @@ def test_factor_solve_to_round_off_and_refactor_with_new_values():
     assert v2 == v1 + 1 == chol.version
     x2 = chol.solve(b)
     assert np.abs(m2 @ x2 - b).max() <= 1e-12 * np.abs(b).max()
-    chol.close()
 
 
 def test_solve_before_factor_is_an_error():
@@ -44,29 +43,46 @@ def test_solve_before_factor_is_an_error():
         chol.solve(np.ones(20))
 
 
-def test_refactorisations_read_the_new_values_whichever_way_they_reach_petsc():
-    """The values go into PETSc's own array when it shares ours (probed), else through
-    setValuesCSR: both routes refactorise with the new values, and the caller's array is never
-    aliased (changing it after factor() changes nothing)."""
+def test_refactorisations_read_the_new_values_and_never_alias_the_callers_array():
+    """Each factor() reads the values it is given (a copy: changing the caller's array after
+    factor() changes nothing), and the same values give the same solution bit for bit."""
     m = _spd(120, 4)
     b = np.random.default_rng(5).normal(size=120)
-    shared = PatternCholesky(m.indptr, m.indices)
-    copied = PatternCholesky(m.indptr, m.indices)
-    copied._shares_values = False
+    chol = PatternCholesky(m.indptr, m.indices)
+    first = None
     for k in range(3):
         data = m.data * (1.0 + k) + (m.indices == np.repeat(np.arange(120), np.diff(m.indptr)))
         mk = sp.csr_matrix((data, m.indices, m.indptr), shape=m.shape)
         expected = np.linalg.solve(mk.toarray(), b)
-        for chol in (shared, copied):
-            chol.factor(data)
-            data_before = data.copy()
-            data *= 3.0  # the caller reuses its buffer
-            x = chol.solve(b)
-            data[...] = data_before
-            assert np.abs(x - expected).max() <= 1e-10 * np.abs(expected).max()
-        assert np.array_equal(shared.solve(b), copied.solve(b))  # the same factor, bit for bit
-    shared.close()
-    copied.close()
+        chol.factor(data)
+        data_before = data.copy()
+        data *= 3.0  # the caller reuses its buffer
+        x = chol.solve(b)
+        data[...] = data_before
+        assert np.abs(x - expected).max() <= 1e-10 * np.abs(expected).max()
+        if k == 0:
+            first = x
+    chol.factor(m.data * 1.0 + (m.indices == np.repeat(np.arange(120), np.diff(m.indptr))))
+    assert np.array_equal(chol.solve(b), first)
+
+
+def test_a_matrix_that_is_not_positive_definite_fails_in_factor_and_blocks_solve():
+    m = _spd(40, 7)
+    chol = PatternCholesky(m.indptr, m.indices)
+    chol.factor(m.data)
+    bad = m.data.copy()
+    bad[np.flatnonzero(m.indices == np.repeat(np.arange(40), np.diff(m.indptr)))[5]] = -1.0
+    with pytest.raises(RuntimeError, match="not positive"):
+        chol.factor(bad)
+    with pytest.raises(RuntimeError, match="before a successful factor"):
+        chol.solve(np.ones(40))
+
+
+def test_a_pattern_without_its_diagonal_is_refused():
+    m = sp.csr_matrix(np.array([[0.0, 1.0], [1.0, 2.0]]))
+    m.eliminate_zeros()
+    with pytest.raises(InputError, match="every diagonal entry"):
+        PatternCholesky(m.indptr, m.indices)
 
 
 def test_factor_rejects_values_of_another_pattern():
@@ -74,4 +90,3 @@ def test_factor_rejects_values_of_another_pattern():
     chol = PatternCholesky(m.indptr, m.indices)
     with pytest.raises(InputError, match=f"needs {m.nnz} values"):
         chol.factor(np.ones(m.nnz + 1))
-    chol.close()

@@ -20,8 +20,8 @@ Lagrangian method with semismooth Newton inner steps (fast when the active set s
 factorisations), and when that exceeds a small budget, by a primal–dual interior point method
 (robust for near-degenerate jammed piles, where redundant contacts make the multipliers
 non-unique) polished by the Newton solver; only if both fail do plain Jacobi sweeps take over.
-The interior point matrices share one pattern per QP: PETSc's Cholesky analyses it once
-(:mod:`porenet.cholesky`). A run whose QPs keep defeating the Newton solver (jammed piles) goes
+The interior point matrices share one pattern per QP: it is ordered and analysed once
+(:mod:`porenet.cholesky`, the pressure solve's compiled Cholesky). A run whose QPs keep defeating the Newton solver (jammed piles) goes
 to the interior point method first (the solver routes of :class:`NeighbourList`).
 Rounds repeat until every pair distance is ≥ d(1 − tol/2). Pair candidates come from a Verlet
 list (:class:`NeighbourList`, a periodic :class:`scipy.spatial.cKDTree`) that contains every
@@ -788,7 +788,7 @@ def _solve_qp(
                 except (np.linalg.LinAlgError, RuntimeError):
                     return None, lam, len(cache)
                 cache[key] = solve
-            try:  # a sparse factorisation may report a zero pivot only when it is used
+            try:  # (the dual solver refactorises inside its solve)
                 delta = -solve(grad)
             except RuntimeError:
                 return None, lam, len(cache)
@@ -928,22 +928,17 @@ def _interior_point(
             return None, lam, it
 
         # M Δλ − Δs = −rp, s Δλ + λ Δs = −rc, for the affine and the corrected rc
+        # (a factorisation that succeeded has nothing left to fail in its solves)
         rc = lam * s
-        try:  # a sparse factorisation may report a zero pivot only when it is used
-            dl_a = solve(-rp - rc / lam)
-            ds_a = (-rc - s * dl_a) / lam
-            a_p = min(_max_step(lam, dl_a), _max_step(s, ds_a))
-            mu_aff = float((lam + a_p * dl_a) @ (s + a_p * ds_a)) / nc
-            sigma = (mu_aff / mu) ** 3 if mu > 0.0 else 0.0
-            rc = lam * s + dl_a * ds_a - sigma * mu
-            dl = solve(-rp - rc / lam)
-        except RuntimeError:
-            return None, lam, it
+        dl_a = solve(-rp - rc / lam)
+        ds_a = (-rc - s * dl_a) / lam
+        a_p = min(_max_step(lam, dl_a), _max_step(s, ds_a))
+        mu_aff = float((lam + a_p * dl_a) @ (s + a_p * ds_a)) / nc
+        sigma = (mu_aff / mu) ** 3 if mu > 0.0 else 0.0
+        rc = lam * s + dl_a * ds_a - sigma * mu
+        dl = solve(-rp - rc / lam)
         ds = (-rc - s * dl) / lam
-        try:
-            dl, ds, alpha = _centrality_correctors(lam, s, dl, ds, sigma * mu, solve)
-        except RuntimeError:
-            return None, lam, it
+        dl, ds, alpha = _centrality_correctors(lam, s, dl, ds, sigma * mu, solve)
         step = 0.99 * alpha
         lam = lam + step * dl
         s = s + step * ds
@@ -1228,14 +1223,15 @@ def remove_approach_velocity(
     warm = neighbours
     lam0 = ipm0 = None
     if warm is not None:
-        lam0, ipm0 = warm._recall("v", row_keys)
+        # stored in m/s (each call's QP is in units of its own largest speed)
+        lam0, ipm0 = (None if x is None else x / speed for x in warm._recall("v", row_keys))
     active0 = None
     if guess is not None:
         active0 = np.concatenate((guess, np.zeros(wl.size + wh.size, dtype=bool)))
     route = neighbours.route("v") if neighbours is not None else None
     c, lam = _solve(rows, g, 1e-12, lam0, active0, route, ipm0)
     if c is not None and lam is not None and warm is not None:
-        warm._store("v", row_keys, lam)
+        warm._store("v", row_keys, lam * speed)
     if c is not None:
         vel[grains] = (v0 + c.reshape(-1, 2)) * speed
         walls(vel)
