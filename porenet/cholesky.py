@@ -75,23 +75,29 @@ class PatternCholesky:
         if indices.size and (indices.min() < 0 or indices.max() >= n):
             raise InputError(f"PatternCholesky: column indices must lie in [0, {n})")
         row = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
-        if np.count_nonzero(row == indices) != n:
-            raise InputError("PatternCholesky needs every diagonal entry in the pattern")
-        upper = row < indices
+        diagonal = np.flatnonzero(row == indices)
+        if not np.array_equal(row[diagonal], np.arange(n)):
+            raise InputError("PatternCholesky needs every diagonal entry in the pattern, once")
+        upper = np.flatnonzero(row < indices)
+        ia, ib = row[upper], indices[upper]
         if n:
-            self.perm = np.asarray(_ordering()(n, row[upper], indices[upper]), dtype=np.int64)
+            self.perm = np.asarray(_ordering()(n, ia, ib), dtype=np.int64)
         else:
             self.perm = np.zeros(0, dtype=np.int64)
         pinv = np.empty(n, dtype=np.int64)
         pinv[self.perm] = np.arange(n)
-        # the entries of upper(P A Pᵀ) in CSC order, as positions in the pattern
-        pr, pc = pinv[row], pinv[indices]
-        keep = np.flatnonzero(pr <= pc)
-        order = np.lexsort((pr[keep], pc[keep]))
-        self._source = keep[order]
-        self._ci = pr[self._source]
-        self._cp = np.zeros(n + 1, dtype=np.int64)
-        np.cumsum(np.bincount(pc[self._source], minlength=n), out=self._cp[1:])
+        # upper(P A Pᵀ) in CSC by the pressure solve's compiled pass (each column: its diagonal,
+        # then its off-diagonal entries); given the entries' positions in the pattern as values,
+        # it returns where each entry of C comes from
+        m = upper.size
+        self._cp = np.empty(n + 1, dtype=np.int64)
+        self._ci = np.empty(n + m, dtype=np.int64)
+        where = np.empty(n + m)
+        _k.permute_upper(
+            ia, ib, -upper.astype(np.float64), m, diagonal.astype(np.float64),
+            pinv, self._cp, self._ci, where, np.empty(n, dtype=np.int64),
+        )  # fmt: skip
+        self._source = where.astype(np.int64)
         self._cx = np.empty(self._source.size)
         self._nnz = indices.size
         i8 = np.int64
