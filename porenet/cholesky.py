@@ -7,7 +7,8 @@ factorisation is numeric only. Both are the compiled simplicial (up-looking) Cho
 pressure solve (:mod:`porenet._flow_kernels`), with the same approximate minimum degree ordering
 (:class:`porenet.flow.FillReducingOrdering`). Until 2026-12-23 this was PETSc's own Cholesky
 (``PCCHOLESKY``, quotient minimum degree); replayed on the paper's φ = 0.71 slide-rule trace,
-the kernels make a step ≈ 20 % cheaper (``benchmarks/pattern_cholesky.py``, docs/dynamics.md).
+the kernels make the contact step ×1.2 faster (``benchmarks/pattern_cholesky.py``,
+``benchmarks/contacts.py``, docs/dynamics.md).
 
 Units: none (pure linear algebra).
 """

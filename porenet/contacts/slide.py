@@ -21,8 +21,9 @@ factorisations), and when that exceeds a small budget, by a primal–dual interi
 (robust for near-degenerate jammed piles, where redundant contacts make the multipliers
 non-unique) polished by the Newton solver; only if both fail do plain Jacobi sweeps take over.
 The interior point matrices share one pattern per QP: it is ordered and analysed once
-(:mod:`porenet.cholesky`, the pressure solve's compiled Cholesky). A run whose QPs keep defeating the Newton solver (jammed piles) goes
-to the interior point method first (the solver routes of :class:`NeighbourList`).
+(:mod:`porenet.cholesky`, the pressure solve's compiled Cholesky). A run whose QPs keep
+defeating the Newton solver (jammed piles) goes to the interior point method first (the solver
+routes of :class:`NeighbourList`).
 Rounds repeat until every pair distance is ≥ d(1 − tol/2). Pair candidates come from a Verlet
 list (:class:`NeighbourList`, a periodic :class:`scipy.spatial.cKDTree`) that contains every
 pair closer than d + 2·m + 0.05d, m ≥ the largest final displacement (rebuilt if corrections
