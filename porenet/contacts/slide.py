@@ -1224,8 +1224,10 @@ def remove_approach_velocity(
     warm = neighbours
     lam0 = ipm0 = None
     if warm is not None:
-        # stored in m/s (each call's QP is in units of its own largest speed)
-        lam0, ipm0 = (None if x is None else x / speed for x in warm._recall("v", row_keys))
+        lam0, ipm0 = warm._recall("v", row_keys)
+        if ipm0 is not None:  # stored in m/s (each call's QP is in units of its own largest speed)
+            ipm0 = ipm0 / speed
+            lam0 = None if lam0 is None else ipm0  # (the same multipliers: one division)
     active0 = None
     if guess is not None:
         active0 = np.concatenate((guess, np.zeros(wl.size + wh.size, dtype=bool)))
