@@ -34,6 +34,7 @@ from porenet.io import atomic_open
 __all__ = [
     "draw_grains",
     "draw_lines",
+    "fit_band",
     "plot_configuration",
     "plot_histograms",
     "plot_kappa_vs_porosity",
@@ -341,6 +342,37 @@ def _histogram_panel(
 # --------------------------------------------------------------------------------------------
 
 
+def fit_band(
+    fit: InverseLogFit, lo: float, hi: float, points: int = 400
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(φ, lower, upper) of the fitted κ/κ0 = (a + b ln φ)⁻¹ on [lo, hi] up to just below its
+    divergence: the ± 1 s.e. interval of y = κ0/κ = a + b ln φ, whose standard error
+    s = √(gᵀ C g), g = (1, ln φ), follows exactly from the fit's covariance C of (a, b) (y is
+    linear in them), mapped through the monotone κ = 1/y: lower = 1/(y + s), upper = 1/(y − s),
+    +inf where y ≤ s (the band reaches the divergence). With Gaussian errors of a, b these are
+    the 16th and 84th percentiles of κ. None without a finite covariance or where the curve
+    has no positive part."""
+    cov = np.asarray(fit.cov, dtype=np.float64)
+    if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+        return None
+    top = hi
+    if fit.b < 0:
+        top = min(hi, float(np.exp(-fit.a / fit.b)) - 1e-3)
+    if top <= lo:
+        return None
+    xs = np.linspace(lo, top, points)
+    g = np.column_stack([np.ones_like(xs), np.log(xs)])
+    y = g @ np.array([fit.a, fit.b])
+    keep = y > 0
+    if not keep.any():
+        return None
+    xs, g, y = xs[keep], g[keep], y[keep]
+    s = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, cov, g), 0.0))
+    with np.errstate(divide="ignore"):
+        upper = np.where(y > s, 1.0 / np.where(y > s, y - s, 1.0), np.inf)
+    return xs, 1.0 / (y + s), upper
+
+
 def plot_kappa_vs_porosity(
     path: str | os.PathLike[str],
     phi: ArrayLike,
@@ -352,7 +384,8 @@ def plot_kappa_vs_porosity(
     logy: bool = False,
     dpi: float = 150,
 ) -> Path:
-    """κ/κ0 (dimensionless) against porosity with error bars and the fitted (a + b ln φ)⁻¹.
+    """κ/κ0 (dimensionless) against porosity with error bars and the fitted (a + b ln φ)⁻¹
+    with its ± 1 s.e. band (:func:`fit_band`).
 
     ``err`` are standard errors of ``kappa_ratio`` (or None). ``paper_fit`` = (a, b) draws the
     paper's curve (dashed) for comparison; None omits it. Curves are drawn up to just below
@@ -390,6 +423,11 @@ def plot_kappa_vs_porosity(
                 f"\nφ_div = {fit.phi_divergence:.3f}"
             ),
         )
+        band = fit_band(fit, lo, hi)
+        if band is not None:
+            xs, low, high = band
+            high = np.minimum(high, 1e6 * float(np.nanmax(k)))  # (+inf: up to the divergence)
+            ax.fill_between(xs, low, high, color="tab:red", alpha=0.2, lw=0, label="fit ± 1 s.e.")
         if np.isfinite(fit.phi_divergence) and lo < fit.phi_divergence < hi:
             ax.axvline(fit.phi_divergence, color="tab:red", ls=":", lw=0.8)
     if paper_fit is not None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
@@ -9,6 +11,7 @@ from matplotlib.figure import Figure
 from porenet.analysis import fit_inverse_log, inverse_log_model, mean_histogram
 from porenet.errors import InputError
 from porenet.plotting import (
+    fit_band,
     plot_configuration,
     plot_histograms,
     plot_kappa_vs_porosity,
@@ -86,6 +89,39 @@ def test_plot_kappa_vs_porosity(tmp_path):
     assert_png(plot_kappa_vs_porosity(tmp_path / "k.png", phi, k, 0.02 * k, fit), tmp_path)
     out = plot_kappa_vs_porosity(tmp_path / "k.png", phi, k, None, None, paper_fit=None, logy=True)
     assert_png(out, tmp_path)
+
+
+def test_fit_band_is_the_one_sigma_interval_of_the_fitted_curve():
+    """The band of the κ/κ0 plot: y = κ0/κ ± √(gᵀCg) by hand at one point, mapped to κ; the
+    16th and 84th percentiles of the curve over (a, b) drawn from the fit's covariance; zero
+    width for a zero covariance; +inf where the interval reaches the divergence; no band past
+    the divergence or without a finite covariance."""
+    phi = np.linspace(0.57, 0.80, 9)
+    noise = 1 + 0.01 * np.random.default_rng(5).standard_normal(9)
+    k = inverse_log_model(phi, -0.21, -1.01) * noise
+    fit = fit_inverse_log(phi, k, 0.002 * k)
+    xs, low, high = fit_band(fit, 0.55, 0.80)
+    assert np.all(low < fit(xs)) and np.all(fit(xs) < high) and np.all(np.isfinite(high))
+    i = 123
+    g = np.array([1.0, np.log(xs[i])])
+    y = fit.a + fit.b * np.log(xs[i])
+    s = np.sqrt(g @ fit.cov @ g)
+    assert (low[i], high[i]) == (
+        pytest.approx(1 / (y + s), rel=1e-12),
+        pytest.approx(1 / (y - s), rel=1e-12),
+    )
+    ab = np.random.default_rng(0).multivariate_normal([fit.a, fit.b], fit.cov, size=400000)
+    at = 0.70
+    samples = 1.0 / (ab[:, 0] + ab[:, 1] * np.log(at))
+    _, lo2, hi2 = fit_band(fit, at, at + 1e-9, points=1)
+    p16, p84 = np.percentile(samples, [15.865, 84.135])
+    assert (lo2[0], hi2[0]) == (pytest.approx(p16, rel=2e-3), pytest.approx(p84, rel=2e-3))
+    _, lo3, hi3 = fit_band(replace(fit, cov=np.zeros((2, 2))), 0.6, 0.7)
+    np.testing.assert_array_equal(lo3, hi3)
+    wide = replace(fit, cov=1e4 * fit.cov)
+    assert np.isinf(fit_band(wide, 0.55, 0.9)[2][-1])  # the interval reaches the divergence
+    assert fit_band(replace(fit, cov=np.full((2, 2), np.nan)), 0.6, 0.7) is None
+    assert fit_band(fit, 0.83, 0.9) is None  # beyond the divergence
 
 
 def test_plot_permeability_curve(tmp_path):

@@ -482,3 +482,105 @@ def test_a_mixed_sweep_checks_the_memory_of_its_largest_run(tmp_path, monkeypatc
         with pytest.raises(InputError, match="run.max_steps = 1000000 would need about"):
             run_sweep(cfg, order, jobs=1, stream=None)
     assert not any(tmp_path.iterdir())
+
+
+def test_the_page_states_the_presets_wall_time_target():
+    """The first paragraph compares the runs' computing time with the preset's target, and
+    says when the runs come from several commits (sittings) rather than one measurement."""
+    from verification.report import PRESETS, _wall_target_sentence
+
+    paper, tiny = PRESETS["paper"], PRESETS["tiny"]
+    assert paper.wall_target_min == 30.0 and tiny.wall_target_min is None
+    assert _wall_target_sentence(tiny, {"busy_s": 1e6}, 2, 1) == ""
+    met = _wall_target_sentence(paper, {"busy_s": 1500.0}, 2, 1)
+    assert met == " The target for this preset is at most 30 min with 2 jobs: met."
+    missed = _wall_target_sentence(paper, {"busy_s": 5400.0}, 2, 2)
+    assert "not met: 3.0 times as long" in missed and "2 commits, in several sittings" in missed
+    assert "just above it (31.5 min)" in _wall_target_sentence(paper, {"busy_s": 1890.0}, 2, 1)
+
+
+def _peaks(*angles):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(angles=np.array(angles, dtype=float))
+
+
+def test_a_main_peak_along_the_flow_is_no_chevron():
+    """Folded peaks always lie in [0°, 90°]: a peak at 90° is one direction along the flow,
+    not a chevron's pair of arms, so the chevron row must not call it 'inside the range';
+    a peak pair α, 180° − α is compared with the experiments' 30°–90°; quoted angle errors are
+    at least half a bin."""
+    from verification.report import comparison_rows, kappa_fit
+
+    phi = np.linspace(0.57, 0.80, 9)
+    fit = kappa_fit(phi, 1.0 / (-0.2 - 1.0 * np.log(phi)), None)
+
+    def chevron(angle):
+        rows = comparison_rows(
+            {0.71: _peaks(angle)}, {0.71: [0.0]}, {0.71: _peaks(angle)}, {0.71: [0.0]}, {},
+            fit, {},
+        )  # fmt: skip
+        return next(r for r in rows if r["quantity"].startswith("chevron"))
+
+    along = chevron(89.0)
+    assert along["verdict"].startswith("no chevron pair")
+    assert along["ours"] == "89° ± 2.5°" and along["error"] == 2.5
+    assert along["bootstrap_error"] == 0.0
+    assert chevron(62.0)["verdict"] == "inside the range"
+    assert chevron(20.0)["verdict"] == "outside the range"
+
+
+def test_the_fit_discussion_says_where_the_form_misses_the_means():
+    """A form that misfits beyond the errors: the residuals in standard errors, and at the
+    highest porosity the fitted value against ours; a form that fits says nothing of it."""
+    from porenet.analysis import inverse_log_model
+    from verification.report import _misfit_sentence, kappa_fit
+
+    phi = np.round(np.linspace(0.57, 0.80, 9), 2)
+    exact = inverse_log_model(phi, -0.1, -0.6)
+    bent = exact * (1.0 + 0.2 * (phi - 0.57) / 0.23) ** np.where(phi > 0.78, -3.0, 1.0)
+    se = 0.01 * bent
+    kstats = {
+        float(p): {"kappa_ratio_mean": float(k), "kappa_ratio_se": float(s)}
+        for p, k, s in zip(phi, bent, se, strict=True)
+    }
+    fit = kappa_fit(phi, bent, se)
+    text = _misfit_sentence(fit, kstats)
+    assert not fit.absolute_sigma and "The residuals run from" in text
+    assert "At φ = 0.80 the fit gives" in text
+    good = {
+        p: dict(v, kappa_ratio_mean=float(e))
+        for (p, v), e in zip(kstats.items(), exact, strict=True)
+    }
+    assert _misfit_sentence(kappa_fit(phi, exact, se), good) == ""
+
+
+def test_sensitivity_cases_are_discussed_against_the_same_seeds():
+    """One clause per case: κ change in per cent and in standard errors of a difference of
+    two means, a moved highest peak, steps to steady or 'capped'; the time step and the
+    contact rule are left to their own paragraphs; the Δt verdict is withheld for capped runs
+    and names a moved peak."""
+    from verification.report import _sensitivity_discussion, _time_step_discussion
+
+    kstats = {0.71: {"runs": 5, "kappa_ratio_se": 0.1, "kappa_ratio_mean": 10.0}}
+    rows = {
+        0.71: [
+            ["reference", "90°", 10.0, 1600, "2/2 (steps 20000, 21000)"],
+            ["pressure_x10", "90°", 10.2, 1610, "2/2 (steps 18000, 19000)"],
+            ["reservoirs_at_outermost_grains", "75°, 30°", 11.0, 1650, "2/2 (steps 1, 2)"],
+            ["line_push_project", "60°", 8.0, 2000, "0/2 (steps 20000, 20000)"],
+            ["dt_halved", "79°", 10.3, 1600, "2/2 (steps 40000, 41000)"],
+            ["contact_rule_slide", "0°, 60°", 6.0, 2500, "0/2 (steps 20000, 20000)"],
+        ]
+    }
+    steps = {0.71: {"reference": 20500.0, "pressure_x10": 18500.0}}
+    text = _sensitivity_discussion(rows, kstats, steps)
+    se = 0.1 * np.sqrt(5) * np.sqrt(2 / 2)
+    assert f"`pressure_x10` +2 % in κ/κ0 ({0.2 / se:+.1f} s.e.), 0.90× the steps" in text
+    assert "highest peak 75°, 30° against 90°" in text
+    assert "`line_push_project` -20 % in κ/κ0" in text and "(capped: a transient)" in text
+    assert "dt_halved" not in text and "contact_rule_slide" not in text
+    dt = _time_step_discussion(kstats, rows, 2)
+    assert "the main peak moves by more than 10° at φ = 0.71" in dt
+    capped = {0.71: [rows[0.71][0], ["dt_halved", "90°", 10.3, 1600, "1/2 (steps 40000, 40000)"]]}
+    assert "no verdict on the paper's invariance" in _time_step_discussion(kstats, capped, 2)

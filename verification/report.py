@@ -61,7 +61,7 @@ PAPER = {
     #: "aligning themselves in angles between 50° and 130°, with approximately the same
     #: probability" (φ = 0.80)
     "flat_range": {0.80: (50.0, 130.0)},
-    #: chevron angles of the experiments the paper cites (its Fig. 2 caption)
+    #: chevron angles of the experiments the paper cites (its Fig. 1 caption)
     "chevron_range": (30.0, 90.0),
     "a": PAPER_FIT_A,
     "b": PAPER_FIT_B,
@@ -85,6 +85,8 @@ class Preset:
     #: snapshots for the animations (run.snapshot_every)
     snapshot_every: int = 0
     overrides: dict = field(default_factory=dict)
+    #: the wall time the project aims at for the whole preset with two jobs (min), or None
+    wall_target_min: float | None = None
 
     def config(self) -> SimulationConfig:
         base = {
@@ -97,6 +99,10 @@ class Preset:
         return SimulationConfig().with_overrides(base)
 
 
+#: a folded histogram peak this close to 90° (one bin of the 36) is taken as the single
+#: direction along the flow, not as a chevron's pair of arms α, 180° − α
+CHEVRON_AXIS_TOLERANCE = 5.0
+
 PRESETS = {
     "quick": Preset(
         "quick",
@@ -106,6 +112,7 @@ PRESETS = {
         max_steps=4000,
         frictionless_max_steps=2000,
         snapshot_every=100,
+        wall_target_min=3.0,
     ),
     # the paper's grid and realizations, nine porosities over its range, every run to its
     # steady state (issue 11); sensitivity at 0.71 and 0.80
@@ -118,6 +125,7 @@ PRESETS = {
         sensitivity_porosities=(0.71, 0.80),
         sensitivity_realizations=2,
         snapshot_every=1000,
+        wall_target_min=30.0,
     ),
     # the smallest end-to-end run, for the test suite
     "tiny": Preset(
@@ -363,8 +371,24 @@ def run_commits(runs: Path) -> dict[str, int]:
     return counts
 
 
+#: the smallest error an angle is quoted with: half a bin of the 36-bin histograms (a bootstrap
+#: spread below that, e.g. 0° for a peak that every resample puts in the same bin, or for the
+#: extremum that a folded, symmetric profile always has at 90°, is resolution, not accuracy)
+ANGLE_RESOLUTION = 2.5
+#: an angle agrees with the paper's within this many degrees (two bins)
+ANGLE_AGREEMENT = 10.0
+
+
+def _angle_error(err: float) -> float:
+    """A peak's quoted error: its bootstrap spread, at least :data:`ANGLE_RESOLUTION`."""
+    return max(float(err), ANGLE_RESOLUTION) if np.isfinite(err) else float(err)
+
+
 def _angle_with_error(angle: float, err: float) -> str:
-    return f"{angle:.0f}° ± {err:.0f}°" if np.isfinite(err) else f"{angle:.0f}°"
+    if not np.isfinite(err):
+        return f"{angle:.0f}°"
+    e = _angle_error(err)
+    return f"{angle:.0f}° ± {e:.1f}°" if e < 10.0 else f"{angle:.0f}° ± {e:.0f}°"
 
 
 def _peak_near(pk, err, target: float, window: float = 15.0) -> tuple[float, float] | None:
@@ -387,8 +411,9 @@ def comparison_rows(
 ) -> list[dict]:
     """The comparison with the paper, one row per statement of its text: quantity, ours,
     paper, verdict (and the numbers behind them). Peak errors are bootstrap spreads over the
-    realizations (:func:`porenet.analysis.peak_uncertainty`); "agrees" for an angle means
-    within 10° of the paper's."""
+    realizations (:func:`porenet.analysis.peak_uncertainty`), at least
+    :data:`ANGLE_RESOLUTION`; "agrees" for an angle means within :data:`ANGLE_AGREEMENT` of the
+    paper's."""
     rows: list[dict] = []
 
     def add(quantity: str, ours: str, paper: str, verdict: str, **values) -> None:
@@ -404,8 +429,11 @@ def comparison_rows(
         if hit is None:
             add(quantity, f"no peak near {target:.0f}° (peaks: {others})", paper, "differs")
             return
-        verdict = "agrees" if abs(hit[0] - target) <= 10.0 else "differs"
-        add(quantity, _angle_with_error(*hit), paper, verdict, angle=hit[0], error=hit[1])
+        verdict = "agrees" if abs(hit[0] - target) <= ANGLE_AGREEMENT else "differs"
+        add(
+            quantity, _angle_with_error(*hit), paper, verdict, angle=hit[0],
+            error=_angle_error(hit[1]), bootstrap_error=hit[1],
+        )  # fmt: skip
 
     if 0.57 in peaks:
         angle_row("most frequent angle, φ = 0.57", peaks[0.57], peak_err[0.57], 90.0,
@@ -419,13 +447,21 @@ def comparison_rows(
         pk, err = interior_peaks[0.71], interior_peak_err[0.71]
         if len(pk.angles):
             a = float(pk.angles[0])
+            # a folded peak at 90° is one direction (along the flow), not the pair α, 180° − α
+            # of a chevron's arms, which the paper links to its 60°/120° (folded peaks always
+            # lie in [0°, 90°], so the range test alone could only fail below 30°)
+            if abs(a - 90.0) <= CHEVRON_AXIS_TOLERANCE:
+                verdict = "no chevron pair (the main peak is along the flow)"
+            else:
+                verdict = "inside the range" if lo <= a <= hi else "outside the range"
             add(
                 "chevron angle (main peak away from the lines, φ = 0.71)",
                 _angle_with_error(a, float(err[0])),
                 f"experiments (paper's Ref. Adrian 2003): {lo:.0f}°–{hi:.0f}°",
-                "inside the range" if lo <= a <= hi else "outside the range",
+                verdict,
                 angle=a,
-                error=float(err[0]),
+                error=_angle_error(float(err[0])),
+                bootstrap_error=float(err[0]),
             )
     for phi, which in flatness.items():
         stated = phi in PAPER["flat_range"]
@@ -433,8 +469,16 @@ def comparison_rows(
             if key == "interior" and not stated:
                 continue
             f = which[key]
-            if not np.isfinite(f.p_value):
-                ours = "no test (no pairs in the range, or one realization)"
+            if not np.isfinite(f.spread):
+                ours = "no test (no pairs in the range)"
+                verdict = "—"
+            elif not np.isfinite(f.p_value):
+                ours = (
+                    f"bins scatter by {100 * f.spread:.0f} % about their mean, largest/smallest "
+                    f"{f.max_over_min:.2f}; {100 * f.fraction:.0f} % of the pairs (uniform: "
+                    f"{100 * f.uniform_fraction:.0f} %); no χ² test (one realization, or a bin "
+                    "with the same count in every realization, i.e. zero standard error)"
+                )
                 verdict = "—"
             else:
                 ours = (
@@ -469,10 +513,11 @@ def comparison_rows(
         ),
     ):
         z = (ours - paper) / err if err > 0 else float("inf")
+        derived = name.startswith("φ where")  # the paper gives a and b, not exp(−a/b)
         add(
             name,
             f"{ours:.3g} ± {err:.2g}",
-            f"{paper:.3g}",
+            f"{paper:.3g} (from its a, b; text: close to 0.8)" if derived else f"{paper:.3g}",
             "agrees within 2 s.e." if abs(z) <= 2 else f"differs by {abs(z):.0f} s.e.",
             value=float(ours),
             error=float(err),
@@ -648,6 +693,105 @@ def _invocation_sentence(wall: float, computed: int, runs: int, runs_dir: str) -
     return (
         f"{took}, computed {computed} of the runs and reused the other {runs - computed} "
         f"finished ones from `{runs_dir}`"
+    )
+
+
+def _contact_rule_study() -> dict:
+    """The 20×20 contact-rule study's numbers (``docs/figures/contact_rules/numbers.json``,
+    written by ``python -m verification contact-rules``), or {} if it is absent."""
+    from verification.contact_rules import ROOT
+
+    path = ROOT / "docs" / "figures" / "contact_rules" / "numbers.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _study_steady(numbers: dict, case: str) -> tuple[int, int]:
+    """(steady runs, runs) of one case of the contact-rule study."""
+    statuses = [s for k, v in numbers.items() if k.startswith(case + "/") for s in v["statuses"]]
+    return sum(s == "steady" for s in statuses), len(statuses)
+
+
+def _study_peaks(case: str, phi: float) -> str:
+    """'peaks P (all pairs), Q away from the lines' of the study's case at ``phi``."""
+    row = _contact_rule_study().get(f"{case}/{phi:.2f}")
+    if not row:
+        return "no run"
+    return f"peaks {row['peaks_all']} (all pairs), {row['peaks_interior']} away from the lines"
+
+
+def _study_comparison(phi: float, peaks_here: str) -> str:
+    """The stop rule's peaks in the 20×20 contact-rule study at ``phi`` beside this page's
+    (``peaks_here``, as a sensitivity row shows them): whether the highest peak moves with the
+    grid. '' without the study."""
+    from verification.contact_rules import GRAINS
+
+    row = _contact_rule_study().get(f"stop/{phi:.2f}")
+    if not row:
+        return ""
+    moved = _main_peak_moved(peaks_here, row["peaks_all"])
+    lead = (
+        "The stop rule's highest peak depends on the grid"
+        if moved
+        else "The grid does not move the stop rule's highest peak"
+    )
+    return (
+        f" {lead}: the {GRAINS}×{GRAINS} contact-rule study (docs/contact_rules.md) found "
+        f"{_study_peaks('stop', phi)} at this porosity."
+    )
+
+
+def _frictionless_study_sentence(project: bool = True) -> str:
+    """What the 20×20 contact-rule study and the 40×40 runs of docs/dynamics.md §3b say about
+    whether the slide rule (and, with ``project``, the project push-back) reach a steady
+    state, from the study's stored numbers."""
+    from verification.contact_rules import GRAINS
+
+    numbers = _contact_rule_study()
+    cap = numbers.get("_provenance", {}).get("max_steps")
+    if not numbers or cap is None:
+        return "Whether they settle: docs/contact_rules.md, docs/dynamics.md §3b."
+    slide = _study_steady(numbers, "slide")
+    text = (
+        f"In the {GRAINS}×{GRAINS} contact-rule study (docs/contact_rules.md) {slide[0]} of "
+        f"{slide[1]} slide-rule runs became steady within {cap} steps, and sliding packed the "
+        "layer into hexagonal patches"
+    )
+    if not project:
+        return text + "."
+    stop_project = _study_steady(numbers, "stop_project")
+    return (
+        text + f"; with the `project` push-back {stop_project[0]} of {stop_project[1]} did, but "
+        "two 40×40 runs at φ = 0.71 were still moving by up to 1.1 d across the layer after "
+        "34000 steps (docs/dynamics.md §3b)."
+    )
+
+
+def _wall_target_sentence(preset: Preset, makespan: dict, jobs: int, commits: int) -> str:
+    """The preset's wall-time target against the computing time of its runs ('' without a
+    target). Runs made by several commits come from several sittings: their busy time is
+    then a sum over sittings, not one measurement."""
+    if preset.wall_target_min is None:
+        return ""
+    busy, target = makespan["busy_s"] / 60.0, preset.wall_target_min
+    ratio = busy / target
+    if ratio <= 1.0:
+        verdict = "met"
+    elif ratio < 1.1:
+        verdict = f"just above it ({busy:.1f} min)"
+    else:
+        verdict = f"not met: {ratio:.1f} times as long"
+    sittings = (
+        f" (the runs were made by {commits} commits, in several sittings, so that time is a "
+        "sum over them, not one measurement)"
+        if commits > 1
+        else ""
+    )
+    return (
+        f" The target for this preset is at most {target:g} min with {jobs} jobs: {verdict}"
+        f"{sittings}."
     )
 
 
@@ -1074,7 +1218,9 @@ def _markdown(r: ReportData) -> str:
         f"({run_wall:.0f} s of run time summed over runs)"
         f"; {invocation}. Every number below is computed from the runs, made by the code "
         "at the commits listed in the provenance section, and analysed by the code at the "
-        "commit given there; the paper's values are quoted from its text.",
+        "commit given there; the paper's values are quoted from its text (or derived from "
+        "its fit's a and b, where the page says so)."
+        + _wall_target_sentence(preset, r.makespan, r.jobs, len(r.run_commits)),
         "",
     ]
     if curve.provisional:
@@ -1201,7 +1347,7 @@ def _markdown(r: ReportData) -> str:
                 "± s.e.",
                 "runs steady",
                 "κ change over the last quarter of the steps",
-                "grains ≤ 2d from inlet / outlet line (at start)",
+                "grains ≤ 2d from inlet / outlet line (initial lattice, inlet)",
             ],
             [
                 [
@@ -1307,9 +1453,10 @@ def _markdown(r: ReportData) -> str:
         "`line_push_project` resolves so only the grains the inlet overtakes, instead of "
         "pushing them along the flow (in the jammed layers examined most grains hang in chains "
         "from the inlet, docs/dynamics.md §3b). Both let touching grains slide past each "
-        "other, and neither met the steady-state criterion (docs/contact_rules.md, "
-        "docs/dynamics.md §3b), so both run to at most "
-        f"{min(preset.max_steps, preset.frictionless_max_steps)} steps; the last column gives "
+        "other. " + _frictionless_study_sentence() + " Both therefore run to at most "
+        f"{min(preset.max_steps, preset.frictionless_max_steps)} steps here, before a steady "
+        "state; for `line_push_project` a run to its steady state (if it has one at this "
+        "grid) is left undone, a limit of this page. The last column gives "
         f"the largest net displacement of a grain over the last steady-state window "
         f"({config.run.steady_window} steps) when they stop (steady: below "
         f"{config.run.steady_tol:g} d).",
@@ -1320,11 +1467,16 @@ def _markdown(r: ReportData) -> str:
         "the grains are overdamped); `reservoirs_at_outermost_grains` ties the reservoir "
         "pressures to the outermost grains instead of the inlet/outlet lines (DESIGN §3.8); "
         "`cell_length_2w` uses the permeability curve computed with l_cell = 2w "
-        "(`porenet/data/permeability_curve_l2w.json`); `step_cap_x2` continues the main runs of these "
-        "realizations from their last checkpoint to twice the step cap (bit-identical to runs "
-        "started with that cap), "
-        "which shows how far the state at the cap is from a steady one. "
-        "κ_macro/κ0 of each case is relative to "
+        "(`porenet/data/permeability_curve_l2w.json`)"
+        + (
+            "; `step_cap_x2` continues the main runs of these realizations from their last "
+            "checkpoint to twice the step cap (bit-identical to runs started with that cap), "
+            "which shows how far the state at the cap is from a steady one"
+            if any(row[0] == "step_cap_x2" for rows in r.sens_by_phi.values() for row in rows)
+            else " (`step_cap_x2`, the capped main runs continued to twice the cap, is made "
+            "only when a main run of these realizations was capped; none was)"
+        )
+        + ". κ_macro/κ0 of each case is relative to "
         "its own curve's κ0. Differences between cases are to be read against the spread "
         "between realizations (the ± s.e. of the main table).",
         "",
@@ -1341,7 +1493,9 @@ def _markdown(r: ReportData) -> str:
         "## Comparison with the paper",
         "",
         "Every statement the paper makes in numbers, beside ours (angle errors: bootstrap "
-        "spread of the peak over the realizations; a, b: standard errors of the weighted fit, "
+        "spread of the peak over the realizations, at least half a histogram bin, "
+        f"{ANGLE_RESOLUTION:g}°; an angle 'agrees' within {ANGLE_AGREEMENT:g}° of the paper's; "
+        "a, b: standard errors of the weighted fit, "
         "scaled by √(χ²/dof) when the model misfits the means beyond their errors; "
         "steps: mean ± s.e. over the steady runs):",
         "",
@@ -1399,9 +1553,9 @@ def _peak_agreement(phi: float, pk) -> bool | None:
     """Does our folded-peak list agree with the paper's statement at ``phi`` (None: no statement)?"""
     angles = list(pk.angles)
     if abs(phi - 0.57) < 1e-6:  # "most frequent angle lies in the vicinity of 90°"
-        return bool(angles) and abs(angles[0] - 90) <= 10
+        return bool(angles) and abs(angles[0] - 90) <= ANGLE_AGREEMENT
     if abs(phi - 0.71) < 1e-6:  # "preferred angle ... around 60° (and 120°)"
-        return any(abs(a - 60) <= 10 for a in angles)
+        return any(abs(a - 60) <= ANGLE_AGREEMENT for a in angles)
     if abs(phi - 0.80) < 1e-6:  # "no evident preferential direction"
         return not angles
     return None
@@ -1455,7 +1609,61 @@ def _peak_discussion(peaks, interior_peaks) -> str:
             + _phis(same)
             + ", so there the pattern is not only the lines' doing."
         )
+    mid, high = peaks.get(0.71), peaks.get(0.80)
+    if mid is not None and high is not None and len(mid.angles) and len(high.angles):
+        a, b = float(mid.angles[0]), float(high.angles[0])
+        if abs(a - b) <= ANGLE_AGREEMENT:
+            text.append(
+                f"Our φ = 0.71 and 0.80 histograms have the same highest peak ({a:.0f}°, "
+                f"{b:.0f}°): the change between them that the paper describes (from 60°/120° "
+                "to a flat range) is absent here."
+            )
     return " ".join(text)
+
+
+def _sensitivity_discussion(sens_by_phi: dict, kstats: dict, sens_steps: dict) -> str | None:
+    """Each sensitivity case against the main runs of the same seeds (its ``reference`` row):
+    the change of κ_macro/κ0 in per cent and in standard errors of a difference of two means
+    of n runs, σ√(2/n) with σ the main runs' standard deviation at that porosity; a move of
+    the highest peak beyond :data:`ANGLE_AGREEMENT`; the steps to steady against the
+    reference's. Capped cases (transients) are named as such."""
+    sentences = []
+    for phi, rows in sens_by_phi.items():
+        ref = _case_row(rows, "reference")
+        k = kstats.get(phi)
+        if ref is None or not k or k["runs"] < 2 or not k["kappa_ratio_se"] > 0:
+            continue
+        sigma = k["kappa_ratio_se"] * np.sqrt(k["runs"])
+        n = int(re.match(r"\s*\d+/(\d+)", str(ref[4])).group(1))
+        se_diff = sigma * np.sqrt(2.0 / n)
+        parts = []
+        for row in rows:
+            label = row[0]
+            if label in ("reference", "dt_halved", "contact_rule_slide"):
+                continue  # (the time step and the contact rule have paragraphs of their own)
+            z = (row[2] - ref[2]) / se_diff
+            change = round(100 * (row[2] / ref[2] - 1)) + 0  # (+ 0: no "-0")
+            part = f"`{label}` {change:+d} % in κ/κ0 ({z:+.1f} s.e.)"
+            if _main_peak_moved(ref[1], row[1]):
+                part += f", highest peak {row[1] or 'none'} against {ref[1] or 'none'}"
+            steps, steps_ref = (
+                sens_steps.get(phi, {}).get(label),
+                sens_steps.get(phi, {}).get("reference"),
+            )
+            if _row_capped(row):
+                part += " (capped: a transient)"
+            elif steps and steps_ref:
+                part += f", {steps / steps_ref:.2f}× the steps to steady"
+            parts.append(part)
+        if parts:
+            sentences.append(f"at φ = {phi:.2f}: " + "; ".join(parts))
+    if not sentences:
+        return None
+    return (
+        "Sensitivity cases against the main runs of the same seeds (κ differences in standard "
+        "errors of a difference of two means, from the main runs' scatter; beyond ± 2 is "
+        "more than the realizations' scatter explains), " + "; ".join(sentences) + "."
+    )
 
 
 def _step_cap_effect(sens_rows: list) -> str | None:
@@ -1524,9 +1732,8 @@ def _discussion(
             "another, DESIGN §3.7). With frictionless sliding instead (`contact_rule_slide`) "
             f"κ/κ0 at φ = {preset.sensitivity_porosities[0]:.2f} is {rule[2]:.3g} against "
             f"{ref[2]:.3g}, with {rule[3]:.0f} touching pairs against {ref[3]:.0f} and histogram "
-            f"peaks at {rule[1] or 'none'} against {ref[1] or 'none'}; the contact-rule study "
-            "(docs/contact_rules.md) shows at larger grids that sliding never reaches a "
-            "steady state and packs the layer into hexagonal patches."
+            f"peaks at {rule[1] or 'none'} against {ref[1] or 'none'}. "
+            + _frictionless_study_sentence(project=False)
         )
         phi0 = preset.sensitivity_porosities[0]
         slide_angles = _row_angles(rule)
@@ -1546,15 +1753,17 @@ def _discussion(
                 else ""
             )
             parts.append(
-                "The paper's 60° at φ = 0.71 appears in our runs under frictionless sliding "
-                f"(peaks {rule[1]}), not under the stop rule (peaks {ref[1]}): with the stop "
-                "rule a grain halts where it meets the grain ahead of it, so contacts form "
-                "along the direction of motion and chains line up with the flow (90°); grains "
+                "The paper's 60° at φ = 0.71 appears in these runs under frictionless sliding "
+                f"(peaks {rule[1]}; capped, still moving), not under the stop rule (peaks "
+                f"{ref[1]}). A plausible mechanism, not shown by these runs: with the stop rule "
+                "a grain halts where it meets the grain ahead of it, so contacts form along "
+                "the direction of motion and chains line up with the flow (90°), while grains "
                 "that slide off each other settle at 60°, the close-packed direction."
                 + also
-                + " The paper "
-                "states the stop rule but not how a contact that is not head-on resolves; one "
-                "reading consistent with our data is that its grains partly slid."
+                + _study_comparison(phi0, ref[1])
+                + " The paper states the stop rule but not how a contact "
+                "that is not head-on resolves; one reading consistent with our data is that "
+                "its grains partly slid."
             )
     parts.append(
         "Steady state: the displacement criterion (largest displacement relative to the "
@@ -1565,13 +1774,16 @@ def _discussion(
     effect = _step_cap_effect(sens_rows)
     if effect:
         parts.append(effect)
-    parts.append(_fit_discussion(fit, fit_bootstrap))
+    parts.append(_fit_discussion(fit, fit_bootstrap, kstats))
     steps = _steps_discussion(kstats, sens_steps)
     if steps:
         parts.append(steps)
     time_step = _time_step_discussion(kstats, sens_by_phi, preset.sensitivity_realizations)
     if time_step:
         parts.append(time_step)
+    cases = _sensitivity_discussion(sens_by_phi, kstats, sens_steps)
+    if cases:
+        parts.append(cases)
     shape = _shape_discussion(comparison)
     if shape:
         parts.append(shape)
@@ -1604,16 +1816,69 @@ def _shape_discussion(comparison: list[dict]) -> str | None:
             + ", ".join(f"{100 * c['fraction']:.0f} %" for c in flat)
             + f" of the pairs (uniform α: {100 * flat[0]['uniform_fraction']:.0f} %). The χ² "
             "test weighs each bin by its standard error over the realizations: p ≥ 0.01 means "
-            "the bins are as level as that scatter allows one to tell."
+            "the bins are as level as that scatter allows one to tell (with a few realizations "
+            "those standard errors are themselves uncertain, so p is indicative only)."
         )
     chevron = next((c for c in comparison if c["quantity"].startswith("chevron")), None)
     if chevron is not None:
         text.append(
-            f"The chevron angle, our main peak away from the lines at φ = 0.71, is "
-            f"{chevron['ours']}: {chevron['verdict']} of 30°–90° found in the experiments the "
-            "paper cites."
+            (
+                f"Our main peak away from the lines at φ = 0.71 is at {chevron['ours']}, along "
+                "the flow: one direction, not the pair α, 180° − α of a chevron's arms (the "
+                "paper links its chevron to its 60°/120° pair), so the 30°–90° of the "
+                "experiments the paper cites has nothing to compare with."
+            )
+            if chevron["verdict"].startswith("no chevron")
+            else (
+                f"The chevron angle, our main peak away from the lines at φ = 0.71 (a pair "
+                f"α, 180° − α), is {chevron['ours']}: {chevron['verdict']} of 30°–90° found in "
+                "the experiments the paper cites."
+            )
         )
     return " ".join(text) or None
+
+
+def _misfit_sentence(fit, kstats: dict | None) -> str:
+    """Where the fitted form misses the per-porosity means, in their standard errors ('' when
+    it does not, beyond 3 s.e. anywhere, or without the statistics): the largest residuals,
+    and the highest porosity, where the form's divergence would show."""
+    if kstats is None or fit.absolute_sigma:
+        return ""
+    phis = sorted(kstats)
+    if len(phis) != fit.residuals.size:
+        return ""
+    se = np.array([kstats[p]["kappa_ratio_se"] for p in phis])
+    if not (np.all(np.isfinite(se)) and np.all(se > 0)):
+        return ""
+    z = fit.residuals / se
+    if np.abs(z).max() <= 3.0:
+        return ""
+    top = phis[-1]
+    model = float(fit(top))
+    mean = kstats[top]["kappa_ratio_mean"]
+    worst = int(np.argmax(np.abs(z)))
+    changes = int(np.count_nonzero(np.sign(z[1:]) != np.sign(z[:-1])))
+    text = (
+        f" The residuals run from {z.min():+.1f} to {z.max():+.1f} s.e. of the means "
+        f"({', '.join(f'{v:+.1f}' for v in z)} at φ = {', '.join(f'{p:.2f}' for p in phis)})"
+        + (
+            f", changing sign {changes} times in {len(phis) - 1} steps: a systematic misfit, "
+            "not scatter."
+            if len(phis) >= 7 and changes <= (len(phis) - 1) // 2
+            else ": beyond the errors."
+        )
+    )
+    if worst == len(phis) - 1 or abs(z[-1]) > 3.0:
+        text += (
+            f" At φ = {top:.2f} the fit gives {model:.3g} against our {mean:.3g} ± "
+            f"{kstats[top]['kappa_ratio_se']:.2g}"
+            + (
+                "; our κ(φ) grows more slowly there than the form's divergence would have it."
+                if model > mean
+                else "."
+            )
+        )
+    return text
 
 
 def kappa_fit(phis: np.ndarray, kmean: np.ndarray, sigma: np.ndarray | None):
@@ -1628,10 +1893,13 @@ def kappa_fit(phis: np.ndarray, kmean: np.ndarray, sigma: np.ndarray | None):
     return fit
 
 
-def _fit_discussion(fit, bootstrap=None) -> str:
+def _fit_discussion(fit, bootstrap=None, kstats: dict | None = None) -> str:
     """a, b and the divergence porosity against the paper's, with what a κ0 factor explains,
-    and (``bootstrap``, an :class:`~porenet.analysis.InverseLogBootstrap`) how far the
-    realizations' scatter alone moves the fit."""
+    where the form misses our means (``kstats``: the per-porosity statistics, for the
+    residuals in standard errors), and (``bootstrap``, an
+    :class:`~porenet.analysis.InverseLogBootstrap`) how far the realizations' scatter alone
+    moves the fit. The paper gives a and b; its divergence porosity exp(−a/b) is derived from
+    them (its text says only "close to φ = 0.8")."""
     ca, cb = PAPER["a"] / fit.a, PAPER["b"] / fit.b
     phi_paper = float(np.exp(-PAPER["a"] / PAPER["b"]))
     text = (
@@ -1644,19 +1912,28 @@ def _fit_discussion(fit, bootstrap=None) -> str:
             if not fit.absolute_sigma
             else ")."
         )
-        + " A different normalisation κ0 (the "
+    )
+    text += _misfit_sentence(fit, kstats)
+    text += (
+        " A different normalisation κ0 (the "
         "permeability of the empty cell, which sets every conductance's scale) multiplies a and "
         "b by one common factor and leaves the divergence porosity exp(−a/b) unchanged; the "
         f"paper's a and b are {ca:.2f} and {cb:.2f} times ours. The divergence porosity, free "
         f"of that factor, is {fit.phi_divergence:.3g} ± {fit.phi_divergence_err:.2g} against "
-        f"the paper's {phi_paper:.3g}"
+        f"{phi_paper:.3g} from the paper's a and b (its text: 'close to φ = 0.8')"
     )
+    # the two factors are equal exactly when the divergence porosities are: one test, not two
     z = abs(fit.phi_divergence - phi_paper) / fit.phi_divergence_err
-    text += (", within 2 s.e." if z <= 2 else f", {z:.0f} s.e. apart.") + (
-        " The two factors differ, so the shape of κ(φ) differs beyond a normalisation."
-        if abs(ca / cb - 1.0) > 0.1
-        else " The two factors agree within 10 %: up to the normalisation our κ(φ) has the "
-        "paper's shape."
+    text += (
+        ", within 2 s.e.: up to the normalisation the fitted form has the paper's shape"
+        if z <= 2
+        else f", {z:.0f} s.e. apart: the fitted form differs from the paper's beyond a "
+        "normalisation"
+    ) + (
+        ", but where the form misses our data (above) an extrapolated divergence porosity "
+        "says little."
+        if not fit.absolute_sigma
+        else "."
     )
     if bootstrap is not None:
         lo, hi = bootstrap.phi_divergence_interval
@@ -1695,6 +1972,8 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
         z = (half[2] - k["kappa_ratio_mean"]) / (sigma * np.sqrt(1 / n_case + 1 / k["runs"]))
         cases[phi] = {
             "kappa": half[2],
+            "kappa_ref": ref[2],
+            "capped": _row_capped(half) or _row_capped(ref),
             "kappa_main": k["kappa_ratio_mean"],
             "runs": k["runs"],
             "z": z,
@@ -1707,10 +1986,24 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
         return None
     phis = list(cases)
     beyond = [p for p in phis if abs(cases[p]["z"]) >= 2.0]
-    if not beyond:
-        verdict = "within two standard errors everywhere: consistent with the paper's invariance"
+    moved = [p for p in phis if _main_peak_moved(cases[p]["peaks_ref"], cases[p]["peaks"])]
+    capped = [p for p in phis if cases[p]["capped"]]
+    if capped:
+        verdict = (
+            f"runs capped at φ = {_phis(capped)}: transients, so no verdict on the paper's "
+            "invariance"
+        )
+    elif not beyond:
+        verdict = "κ within two standard errors everywhere"
+        verdict += (
+            f", but the main peak moves by more than {ANGLE_AGREEMENT:g}° at φ = {_phis(moved)}: "
+            "the pattern is not shown invariant there"
+            if moved
+            else ", and the main peaks stay within "
+            f"{ANGLE_AGREEMENT:g}°: consistent with the paper's invariance"
+        )
     else:
-        verdict = f"beyond two standard errors at φ = {_phis(beyond)}"
+        verdict = f"κ beyond two standard errors at φ = {_phis(beyond)}"
         signs = {np.sign(cases[p]["z"]) for p in beyond}
         if len(signs) > 1:
             verdict += (
@@ -1720,19 +2013,41 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
             )
         else:
             verdict += ": Δt may matter there; more realizations would decide"
+        if moved:
+            verdict += (
+                f"; the main peak moves by more than {ANGLE_AGREEMENT:g}° at φ = {_phis(moved)}"
+            )
     return (
         "Time step (the paper: the pattern is invariant to a smaller Δt). With the step bound "
         f"halved (`dt_halved`, {n_case} realizations) "
         + "; ".join(
             f"at φ = {p:.2f} κ_macro/κ0 is {c['kappa']:.3g} against {c['kappa_main']:.3g} for "
             f"the {c['runs']} main runs ({100 * (c['kappa'] / c['kappa_main'] - 1):+.1f} %, "
-            f"{c['z']:+.1f} standard errors of the difference), the folded peaks "
-            f"{c['peaks'] or 'none'} against {c['peaks_ref'] or 'none'} and the touching pairs "
-            f"{c['pairs']:.0f} against {c['pairs_ref']:.0f} for the same seeds"
+            f"{c['z']:+.1f} standard errors of the difference) and {c['kappa_ref']:.3g} for the "
+            f"main runs of the same seeds ({100 * (c['kappa'] / c['kappa_ref'] - 1):+.1f} %), "
+            f"the folded peaks {c['peaks'] or 'none'} against {c['peaks_ref'] or 'none'} and the "
+            f"touching pairs {c['pairs']:.0f} against {c['pairs_ref']:.0f} for the same seeds"
             for p, c in cases.items()
         )
         + f": {verdict}."
     )
+
+
+def _main_peak_moved(ref_peaks: str, peaks: str) -> bool:
+    """Whether the highest folded peak of a case lies more than :data:`ANGLE_AGREEMENT` from
+    that of its reference rows (peak lists as the sensitivity rows show them)."""
+    a = _row_angles(["", ref_peaks])
+    b = _row_angles(["", peaks])
+    if not a or not b:
+        return bool(a) != bool(b)
+    return abs(a[0] - b[0]) > ANGLE_AGREEMENT
+
+
+def _row_capped(row: list) -> bool:
+    """Whether any run of a sensitivity row stopped short of its steady state ("k/n (steps …)":
+    k < n)."""
+    m = re.match(r"\s*(\d+)/(\d+)", str(row[4]))
+    return bool(m) and int(m.group(1)) < int(m.group(2))
 
 
 def _place_in_range(value: float, lo: float, hi: float) -> str:
