@@ -1,31 +1,40 @@
 """Compiled (numba) kernels of the pressure solve and the throat geometry (DESIGN §2).
 
 Each kernel is small, typed by its arguments, cached on disk (``cache=True``) and has a
-plain-numpy reference test in ``tests/test_flow_kernels.py``. Nothing here allocates per
-step except where noted; the callers in :mod:`porenet.flow` and :mod:`porenet.throats` own
-the buffers.
+plain-numpy reference test in ``tests/test_flow_kernels.py``. The callers in
+:mod:`porenet.flow` and :mod:`porenet.throats` own the buffers; the kernels that allocate are
+noted (:func:`floating_pores` its result and a flag array, :func:`pore_graph` the pattern).
 
 Kernels:
 
-* :func:`assemble_laplacian` — the CSR graph Laplacian of the pore network (sorted column
-  indices, parallel throats merged, reservoir throats on the diagonal and in the right-hand
-  side coefficients) in one pass over the throats, written into caller-owned buffers.
-* :func:`floating_pores` — the connectivity check: a breadth-first search from every pore
-  that touches a reservoir; returns the pores that no reservoir reaches.
+* :func:`throat_system` — the scaled graph Laplacian in "throat form" (diagonal, the internal
+  throats as (a, b, g) triples, parallel throats kept as separate terms, reservoir throats on
+  the diagonal and in the right-hand side coefficients) in one pass over the throats;
+  :func:`scale_rhs`, :func:`laplacian_product`, :func:`residual` use that form.
+* :func:`floating_pores` — the connectivity check: a union–find (path halving) over the
+  internal throats; returns the pores whose group has no reservoir throat.
 * :func:`pore_graph` — the sorted symmetric pattern of the pore graph (the input of the
-  fill-reducing ordering).
-* :func:`symbolic_cholesky` / :func:`numeric_cholesky` / :func:`cholesky_solve` — a
-  simplicial up-looking sparse Cholesky A = L Lᵀ of a symmetrically permuted SPD matrix
-  (CSparse's ``cs_schol``/``cs_chol`` algorithm, T. Davis, *Direct Methods for Sparse Linear
-  Systems*, SIAM 2006): elimination tree, row patterns by ``ereach``, column counts, numeric
-  factor, and the two triangular solves.
-* :func:`pcg` — conjugate gradients on the CSR matrix, preconditioned by the factor above,
+  fill-reducing ordering); :func:`permute_upper` — the upper triangle of the permuted
+  matrix in CSC, the input of the factorisation.
+* :func:`symbolic_cholesky` / :func:`numeric_cholesky` / :func:`inverse_diagonal` /
+  :func:`cholesky_solve` — a simplicial up-looking sparse Cholesky A = L Lᵀ of a
+  symmetrically permuted SPD matrix (CSparse's ``cs_schol``/``cs_chol`` algorithm, T. Davis,
+  *Direct Methods for Sparse Linear Systems*, SIAM 2006): elimination tree, column counts
+  from the row patterns (``ereach``), numeric factor, reciprocal pivots, and the two
+  triangular solves.
+* :func:`pcg` — conjugate gradients on L in throat form, preconditioned by the factor above,
   warm-started, stopping on the recursively updated (unpreconditioned) residual norm.
 * :func:`smoothed_pcg` — the same CG with the factor applied between Gauss–Seidel sweeps on
   the current matrix (:func:`smoothed_precondition`, over the off-diagonal CSR of
   :func:`offdiagonal_csr`; :func:`gauss_seidel`, :func:`csr_residual`): the large-network path.
+* :func:`throat_flows` — the flow and mean velocity of every throat and the reservoir flows.
 * :func:`throat_geometry` — widths, lengths, directions and barycentres of all throats in
   one pass (the arithmetic of :func:`porenet.throats.build_throats`).
+* :func:`conductance_exponent` / :func:`conductance_finish` — the throat conductances from
+  the curve in two halves around numpy's exponential (the segment of each w/d found from a
+  uniform grid, the argument of the segment's Hermite cubic of ln κ; then κ, the dilute rule
+  above the table and g), and :func:`changed_entries`, the throats whose width or length
+  changed since the last call.
 
 Units: none inside the linear algebra; SI (m) in :func:`throat_geometry`.
 """

@@ -21,7 +21,8 @@ Solvers (``PressureSolver(backend=..., pc=...)``):
     factorisation of the matrix of some earlier step (*lagged*). Because CG iterates to the
     stated tolerance on the *current* matrix, a lagged preconditioner changes only the cost,
     never the answer. CG and the factorisation are compiled kernels
-    (:mod:`porenet._flow_kernels`, numba); PETSc supplies the fill-reducing ordering (QMD).
+    (:mod:`porenet._flow_kernels`, numba); PETSc supplies the fill-reducing ordering
+    (AMD; QMD where PETSc lacks SuiteSparse).
     The system is rebuilt from the throats in one O(E) pass per step (no sparsity pattern is
     kept, so edge flips cost nothing extra); the connectivity check runs when the topology
     changed; the factor is refreshed when a deterministic work model says a refactorisation
@@ -392,7 +393,8 @@ class _LaggedCholeskyCG:
     #: benchmarks/pressure_work_units.py
     #: (2026-12-18, three fits: 0.68–0.76 ns per flop; 27–32, 5.7–6.2 and 1.2–3.8 flops' time,
     #: the last poorly determined and ≤ 12 % of an iteration at 40×40; these constants are the
-    #: first fit, misfit ≤ 7 % over 3 k–20 k pores, ≤ 11 % against the stored one). Before,
+    #: first fit, misfit ≤ 7 % over 3 k–20 k pores; the stored fit of 2026-12-20 differs, see
+    #: docs/flow.md). Before,
     #: 8, 2 and 2–6 were assumed, which priced an iteration at half its time.
     FACTOR_ENTRY_UNITS = 27.0
     SOLVE_ENTRY_UNITS = 5.7
