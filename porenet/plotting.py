@@ -368,8 +368,7 @@ def fit_band(
         return None
     xs, g, y = xs[keep], g[keep], y[keep]
     s = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, cov, g), 0.0))
-    with np.errstate(divide="ignore"):
-        upper = np.where(y > s, 1.0 / np.where(y > s, y - s, 1.0), np.inf)
+    upper = np.where(y > s, 1.0 / np.where(y > s, y - s, 1.0), np.inf)  # (no division by 0)
     return xs, 1.0 / (y + s), upper
 
 

@@ -324,7 +324,12 @@ def _case_row(rows: list, label: str) -> list | None:
 
 def _row_angles(row: list) -> list[float]:
     """The folded peak angles (degrees) of a sensitivity row."""
-    return [float(a) for a in re.findall(r"(\d+)°", str(row[1]))]
+    return _peak_angles(row[1])
+
+
+def _peak_angles(peaks: str) -> list[float]:
+    """The angles (degrees) of a peak list as the pages show it ("90°, 31°")."""
+    return [float(a) for a in re.findall(r"(\d+)°", str(peaks))]
 
 
 def _mean_steady_steps(folders: list[Path]) -> float | None:
@@ -1634,7 +1639,7 @@ def _sensitivity_discussion(sens_by_phi: dict, kstats: dict, sens_steps: dict) -
         if ref is None or not k or k["runs"] < 2 or not k["kappa_ratio_se"] > 0:
             continue
         sigma = k["kappa_ratio_se"] * np.sqrt(k["runs"])
-        n = int(re.match(r"\s*\d+/(\d+)", str(ref[4])).group(1))
+        n = _row_runs(ref)[1]
         se_diff = sigma * np.sqrt(2.0 / n)
         parts = []
         for row in rows:
@@ -2036,8 +2041,8 @@ def _time_step_discussion(kstats: dict, sens_by_phi: dict, n_case: int) -> str |
 def _main_peak_moved(ref_peaks: str, peaks: str) -> bool:
     """Whether the highest folded peak of a case lies more than :data:`ANGLE_AGREEMENT` from
     that of its reference rows (peak lists as the sensitivity rows show them)."""
-    a = _row_angles(["", ref_peaks])
-    b = _row_angles(["", peaks])
+    a = _peak_angles(ref_peaks)
+    b = _peak_angles(peaks)
     if not a or not b:
         return bool(a) != bool(b)
     return abs(a[0] - b[0]) > ANGLE_AGREEMENT
@@ -2046,8 +2051,14 @@ def _main_peak_moved(ref_peaks: str, peaks: str) -> bool:
 def _row_capped(row: list) -> bool:
     """Whether any run of a sensitivity row stopped short of its steady state ("k/n (steps …)":
     k < n)."""
+    steady, runs = _row_runs(row)
+    return steady < runs
+
+
+def _row_runs(row: list) -> tuple[int, int]:
+    """(steady runs, runs) of a sensitivity row, from its "k/n (steps …)" column."""
     m = re.match(r"\s*(\d+)/(\d+)", str(row[4]))
-    return bool(m) and int(m.group(1)) < int(m.group(2))
+    return (int(m.group(1)), int(m.group(2))) if m else (0, 0)
 
 
 def _place_in_range(value: float, lo: float, hi: float) -> str:
