@@ -267,13 +267,54 @@ def resume_run(
         return _drive(sim, out, progress)
 
 
-def _curve_change(out: Path, prov: dict, curve, allow: bool) -> dict | None:
-    """Compare the curve file with the SHA-256 the provenance recorded; return the record of an
-    allowed change (None when unchanged), raise :class:`InputError` for a refused one."""
+def recorded_curve_sha256(prov: dict) -> str | None:
+    """The SHA-256 of the curve a run uses now: the provenance's, or its latest allowed change."""
     recorded = prov.get("curve_sha256")
     for change in prov.get("curve_changes", []) or []:
         if isinstance(change, dict) and change.get("curve_sha256"):
-            recorded = change["curve_sha256"]  # the latest allowed change
+            recorded = change["curve_sha256"]
+    return recorded
+
+
+def moved_curve(out: str | Path, stored: SimulationConfig, wanted: SimulationConfig) -> bool:
+    """Whether ``wanted`` differs from the run's ``stored`` configuration in where its curve
+    file is and not in what it holds: both name a curve, the paths differ, and the file at the
+    wanted path has the SHA-256 the run's provenance records (a copied or moved run folder, a
+    checkout elsewhere). Only the curve path is compared: call it for that key."""
+    out = Path(out)
+    if not stored.curve or not wanted.curve or stored.curve == wanted.curve:
+        return False
+    if not (out / PROVENANCE).is_file():
+        return False
+    prov = read_json(out / PROVENANCE)
+    recorded = recorded_curve_sha256(prov) if isinstance(prov, dict) else None
+    path = Path(_curve_path(wanted, out))
+    return bool(recorded) and path.is_file() and sha256_of(path) == recorded
+
+
+def adopt_moved_curve(out: str | Path, wanted: SimulationConfig) -> bool:
+    """Point the run folder's ``config.toml`` at ``wanted``'s curve path when
+    :func:`moved_curve` holds (the provenance records the move under ``curve_moves``), so that
+    its resumes find the file there; returns whether it did. Call it holding the run's lock."""
+    out = Path(out)
+    stored = load_config(out / CONFIG)
+    if not moved_curve(out, stored, wanted):
+        return False
+    prov = read_json(out / PROVENANCE)
+    move = {"from": stored.curve, "to": wanted.curve, "curve_sha256": recorded_curve_sha256(prov)}
+    prov.setdefault("curve_moves", []).append(move)
+    with deferred_signals():  # config.toml first: a provenance without the move is still true
+        write_text_atomic(
+            out / CONFIG, config_to_toml(stored.with_overrides({"curve": wanted.curve}))
+        )
+        write_json_atomic(out / PROVENANCE, prov)
+    return True
+
+
+def _curve_change(out: Path, prov: dict, curve, allow: bool) -> dict | None:
+    """Compare the curve file with the SHA-256 the provenance recorded; return the record of an
+    allowed change (None when unchanged), raise :class:`InputError` for a refused one."""
+    recorded = recorded_curve_sha256(prov)
     source = getattr(curve, "source", None)
     if not recorded or not source:
         return None

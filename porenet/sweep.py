@@ -167,14 +167,18 @@ def task_config(config: SimulationConfig, task: SweepTask) -> SimulationConfig:
 
 
 def check_stored_config(config: SimulationConfig, task: SweepTask) -> None:
-    """Refuse a run folder that holds a run of another configuration, naming the keys."""
-    from porenet.runner import CONFIG, _describe, config_differences, holds_run
+    """Refuse a run folder that holds a run of another configuration, naming the keys. A curve
+    path that differs only in where the same file is (same SHA-256) is the same configuration
+    (:func:`porenet.runner.moved_curve`; :func:`run_task` then records the new path)."""
+    from porenet.runner import CONFIG, _describe, config_differences, holds_run, moved_curve
 
     if not holds_run(task.folder):
         return
     stored = load_config(task.folder / CONFIG)
     wanted = task_config(config, task)
     keys = config_differences(stored, wanted)
+    if "curve" in keys and moved_curve(task.folder, stored, wanted):
+        keys.remove("curve")
     if keys:
         raise InputError(
             f"{str(task.folder)!r} holds a run of another configuration: "
@@ -189,13 +193,22 @@ def run_task(config: SimulationConfig, task: SweepTask) -> dict:
     The run folder is locked for the whole task (see :func:`porenet.io.run_lock`) and its
     stored configuration compared with the requested one under the lock.
     """
-    from porenet.runner import CHECKPOINT, SUMMARY, holds_run, resume_run, start_run
+    from porenet.runner import (
+        CHECKPOINT,
+        SUMMARY,
+        adopt_moved_curve,
+        holds_run,
+        resume_run,
+        start_run,
+    )
 
     created = [p for p in (task.folder, *task.folder.parents) if not p.exists()]
     task.folder.mkdir(parents=True, exist_ok=True)
     try:
         with run_lock(task.folder):
             check_stored_config(config, task)
+            if holds_run(task.folder):
+                adopt_moved_curve(task.folder, task_config(config, task))
             if is_finished(task.folder):
                 return read_json(task.folder / SUMMARY) | {"skipped": True}
             if (task.folder / CHECKPOINT).is_file():

@@ -109,3 +109,45 @@ def test_two_concurrent_sweeps_with_different_options_never_mix_a_run(tmp_path):
         assert summary["steps"] == config.run.max_steps
         ran = str(read_npz(folder / "checkpoint.npz")[CHECKPOINT_CONFIG])
         assert f"max_steps = {config.run.max_steps}" in ran
+
+
+def test_a_moved_curve_file_with_the_same_content_is_the_same_run(tmp_path, capsys):
+    """A checkout elsewhere (the curve at another path, same SHA-256) reuses and resumes the
+    runs; the new path is recorded. Another file at the new path is still refused."""
+    import shutil
+
+    from porenet.curve import default_curve_path
+
+    old = tmp_path / "old" / "curve.json"
+    old.parent.mkdir()
+    shutil.copy(default_curve_path(), old)
+    out = tmp_path / "runs"
+    base = [*SWEEP, "--porosity", "0.6,0.7", "--out", str(out)]
+    assert porenet_main([*base, "--max-steps", "2", "--curve", str(old)]) == 0
+    finished = run_folder(out, 0.6, 1)
+    unfinished = run_folder(out, 0.7, 1)
+    (unfinished / "summary.json").unlink()  # a run stopped after its last checkpoint
+    (unfinished / "state_final.npz").unlink()
+    stamp = (finished / "summary.json").stat().st_mtime_ns
+    new = tmp_path / "new" / "curve.json"
+    new.parent.mkdir()
+    shutil.move(old, new)
+    capsys.readouterr()
+
+    assert porenet_main([*base, "--max-steps", "2", "--curve", str(new), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["finished"] == 2
+    assert (finished / "summary.json").stat().st_mtime_ns == stamp  # reused, not recomputed
+    for folder in (finished, unfinished):
+        assert load_config(folder / "config.toml").curve == str(new)
+        prov = json.loads((folder / "provenance.json").read_text())
+        (move,) = prov["curve_moves"]
+        assert move == {"from": str(old), "to": str(new), "curve_sha256": prov["curve_sha256"]}
+    assert json.loads((unfinished / "summary.json").read_text())["steps"] == 2
+
+    other = tmp_path / "other.json"
+    data = json.loads(new.read_text())
+    data["description"] += " (edited)"
+    other.write_text(json.dumps(data))
+    assert porenet_main([*base, "--max-steps", "2", "--curve", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert "another configuration" in err and f"curve = {str(new)!r} vs {str(other)!r}" in err
