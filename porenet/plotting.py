@@ -35,6 +35,7 @@ __all__ = [
     "draw_grains",
     "draw_lines",
     "fit_band",
+    "marked_peak_angles",
     "plot_configuration",
     "plot_histograms",
     "plot_kappa_vs_porosity",
@@ -240,8 +241,9 @@ def plot_histograms(
 
     ``stats_by_porosity`` maps φ to :class:`~porenet.analysis.HistogramStats`; with
     ``density`` the probability density (1/degree) is drawn instead of counts. The maxima found
-    by :func:`~porenet.analysis.histogram_peaks` (options ``peak_kwargs``, unfolded so that both
-    α and 180° − α are marked) are drawn as red dotted lines; ``paper_peaks`` maps φ to the
+    by :func:`~porenet.analysis.histogram_peaks` (options ``peak_kwargs``; folded, as the
+    report's tables, and marked at α and 180° − α: :func:`marked_peak_angles`) are drawn as
+    red dotted lines; ``paper_peaks`` maps φ to the
     angles the paper reports (e.g. ``{0.57: [25, 90, 155], 0.71: [60, 120]}``), drawn as grey
     dashed lines, and ``paper_ranges`` maps φ to a range (lo, hi) in degrees it describes (e.g.
     the flat 50°–130° at φ = 0.80), shaded grey. ``interior`` (same porosities) adds a second
@@ -281,6 +283,21 @@ def plot_histograms(
     return save_figure_atomic(fig, path, dpi)
 
 
+def marked_peak_angles(
+    st: HistogramStats, *, density: bool = False, peak_kwargs: Mapping[str, object] | None = None
+) -> list[float]:
+    """The angles (degrees, in [0, 180]) at which a histogram panel marks our peaks: those of
+    :func:`~porenet.analysis.histogram_peaks` with ``peak_kwargs`` (by default folded, as the
+    report's tables give them) and, for folded peaks, their mirrors 180° − α, so that the
+    figure shows the tables' peaks on the whole axis (a peak at 0° or 90° is one line, or
+    both ends of the axis)."""
+    pk = dict(peak_kwargs or {})
+    angles = [float(a) for a in histogram_peaks(st, density=density, **pk).angles]  # type: ignore[arg-type]
+    if pk.get("fold", True):
+        angles += [180.0 - a for a in angles]
+    return sorted({round(a, 9) for a in angles})
+
+
 def _histogram_panel(
     ax: Axes,
     st: HistogramStats,
@@ -292,8 +309,6 @@ def _histogram_panel(
     show_peaks: bool,
     peak_kwargs: Mapping[str, object] | None,
 ) -> None:
-    pk = dict(peak_kwargs or {})
-    pk.setdefault("fold", False)
     mean = st.density_mean if density else st.mean
     err = st.density_std_error if density else st.std_error
     err = np.where(np.isfinite(err), err, 0.0)
@@ -316,14 +331,11 @@ def _histogram_panel(
     )
     if show_peaks:
         try:
-            peaks = histogram_peaks(st, density=density, **pk)  # type: ignore[arg-type]
+            marks = marked_peak_angles(st, density=density, peak_kwargs=peak_kwargs)
         except InputError:
-            peaks = None
-        if peaks is not None:
-            for i, a in enumerate(peaks.angles):
-                ax.axvline(
-                    a, color="tab:red", ls=":", lw=1.2, label="our peaks" if i == 0 else None
-                )
+            marks = []
+        for i, a in enumerate(marks):
+            ax.axvline(a, color="tab:red", ls=":", lw=1.2, label="our peaks" if i == 0 else None)
     for i, a in enumerate(paper_peaks or ()):
         ax.axvline(a, color="0.4", ls="--", lw=1.0, label="paper" if i == 0 else None)
     if paper_range is not None:

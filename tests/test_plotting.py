@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from porenet.analysis import fit_inverse_log, inverse_log_model, mean_histogram
+from porenet.analysis import fit_inverse_log, histogram_peaks, inverse_log_model, mean_histogram
 from porenet.errors import InputError
 from porenet.plotting import (
     fit_band,
+    marked_peak_angles,
     plot_configuration,
     plot_histograms,
     plot_kappa_vs_porosity,
@@ -80,6 +81,23 @@ def test_plot_histograms(tmp_path):
     with pytest.raises(InputError, match="interior histograms"):
         plot_histograms(tmp_path / "two" / "h3.png", stats, interior={0.57: stats[0.57]})
     assert_png(out3, tmp_path / "two")
+
+
+def test_histogram_panels_mark_the_tables_folded_peaks_and_their_mirrors():
+    # an asymmetric profile (35° strong, 130° weak): unfolded, its maxima are not mirror pairs
+    rng = np.random.default_rng(4)
+    reals = [np.concatenate([rng.normal(35, 8, 120), rng.normal(130, 8, 60)]) for _ in range(5)]
+    st = mean_histogram([np.mod(r, 180) for r in reals], 36)
+    folded = [float(a) for a in histogram_peaks(st).angles]  # what the report's tables give
+    unfolded = sorted(float(a) for a in histogram_peaks(st, fold=False).angles)
+    marks = marked_peak_angles(st)
+    assert marks == pytest.approx(sorted(folded + [180.0 - a for a in folded]))
+    assert marks == pytest.approx([180.0 - a for a in reversed(marks)])  # mirror pairs
+    assert len(unfolded) == 2 and abs(unfolded[0] + unfolded[1] - 180.0) > 5.0
+    assert marked_peak_angles(st, peak_kwargs={"fold": False}) == pytest.approx(unfolded)
+    # a peak on the flow direction is one line, not two
+    flow = mean_histogram([np.mod(rng.normal(90, 8, 150), 180) for _ in range(5)], 36)
+    assert marked_peak_angles(flow) == pytest.approx([float(histogram_peaks(flow).angles[0])])
 
 
 def test_plot_kappa_vs_porosity(tmp_path):

@@ -1286,6 +1286,9 @@ def _markdown(r: ReportData) -> str:
         "",
         "![histograms](grud.png)",
         "",
+        "Bars: mean count per realization ± 1 s.e.; red dotted: our peaks of the table below, "
+        "at α and 180° − α; grey dashed: the paper's peaks (grey band: the range it calls flat).",
+        "",
         _md_table(
             [
                 "φ",
