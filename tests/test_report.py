@@ -224,6 +224,21 @@ def test_extended_runs_equal_runs_started_with_the_longer_cap(tmp_path):
     b = read_npz(tmp_path / "long" / "state_final.npz")["positions"]
     assert np.array_equal(a, b)
     assert json.loads((tmp_path / "ext" / "summary.json").read_text())["steps"] == 14
+    assert not list(tmp_path.glob("*.partial"))
+    # an extension stopped after a checkpoint is resumed from it, not copied again
+    for name in ("summary.json", "state_final.npz"):
+        (tmp_path / "ext" / name).unlink()
+    assert int(read_npz(tmp_path / "ext" / "checkpoint.npz")["step"]) == 12
+    extend_runs([tmp_path / "short"], [tmp_path / "ext"], 14, jobs=1)
+    assert np.array_equal(read_npz(tmp_path / "ext" / "state_final.npz")["positions"], b)
+    # a half-written copy left by a killed invocation is made again
+    (tmp_path / "ext2.partial").mkdir()
+    (tmp_path / "ext2.partial" / "junk").write_text("")
+    extend_runs(
+        [tmp_path / "short", tmp_path / "short"], [tmp_path / "ext", tmp_path / "ext2"], 14, jobs=2
+    )
+    assert np.array_equal(read_npz(tmp_path / "ext2" / "state_final.npz")["positions"], b)
+    assert not (tmp_path / "ext2" / "junk").exists() and not list(tmp_path.glob("*.partial"))
 
 
 def test_the_paper_preset_is_the_papers_set_up_run_to_steady_state():

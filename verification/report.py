@@ -16,7 +16,6 @@ import json
 import re
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -40,9 +39,8 @@ from porenet.analysis import (
 from porenet.curve import PermeabilityCurve
 from porenet.errors import InputError
 from porenet.io import provenance, read_json, read_npz, write_json_atomic, write_text_atomic
-from porenet.params import SimulationConfig
-from porenet.runner import resume_run
-from porenet.sweep import is_finished, run_folder, run_sweep, tasks_for
+from porenet.params import SimulationConfig, config_to_toml, load_config
+from porenet.sweep import SweepTask, is_finished, run_folder, run_sweep, tasks_for
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the permeability curve of the cell of length l = 2w (a sensitivity case)
@@ -622,30 +620,33 @@ def pool_order(cases: list[tuple[float, str, dict]]) -> list[tuple[float, str, d
     return sorted(cases, key=key)
 
 
-def _resume_to(args: tuple[Path, int]) -> str:
-    return resume_run(args[0], max_steps=args[1])["status"]
-
-
 def extend_runs(sources: list[Path], targets: list[Path], max_steps: int, jobs: int) -> None:
     """Continue copies of the finished runs ``sources`` to ``max_steps`` in ``targets``
     (resumed from their last checkpoint: bit-identical to runs started with that cap). Targets
-    that already hold a finished run are kept; the sources are never changed."""
-    todo = []
+    that already hold a finished run are kept; the sources are never changed.
+
+    A target is the source copied whole (into a ``.partial`` folder, then renamed) with the
+    cap raised in its ``config.toml``; the copies then run in the sweep's pool
+    (:func:`porenet.sweep.run_sweep`), so an interrupted invocation stops them at a
+    checkpoint, and the next one resumes them where they stopped."""
+    tasks = []
     for src, dst in zip(sources, targets, strict=True):
-        if is_finished(dst):
-            continue
-        if dst.exists():
-            shutil.rmtree(dst)
-        shutil.copytree(src, dst)
-        for name in ("summary.json", "state_final.npz"):
-            (dst / name).unlink(missing_ok=True)
-        todo.append((dst, max_steps))
-    if jobs > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            list(pool.map(_resume_to, todo))
-    else:
-        for task in todo:
-            _resume_to(task)
+        if not dst.exists():
+            partial = dst.with_name(dst.name + ".partial")
+            if partial.exists():
+                shutil.rmtree(partial)  # a copy that a killed invocation left half-written
+            shutil.copytree(src, partial, ignore=shutil.ignore_patterns(".porenet.lock"))
+            for name in ("summary.json", "state_final.npz"):
+                (partial / name).unlink(missing_ok=True)
+            raised = load_config(partial / "config.toml").with_overrides(
+                {"run.max_steps": max_steps}
+            )
+            write_text_atomic(partial / "config.toml", config_to_toml(raised))
+            partial.rename(dst)
+        cfg = load_config(dst / "config.toml")
+        tasks.append(SweepTask(cfg.network.porosity, cfg.network.seed, dst, cfg))
+    if tasks:
+        run_sweep(tasks[0].config, tasks, jobs=jobs)
 
 
 def run_makespan(runs: Path, since: float | None = None) -> dict:
