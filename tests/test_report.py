@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,8 @@ def test_tiny_report_end_to_end(tmp_path):
         "tiny", jobs=1, runs_dir=tmp_path / "runs", docs_dir=tmp_path / "docs", log=lambda *a: None
     )
     text = index.read_text()
+    # the project push-back runs to the main cap, and the page says how many settled
+    assert re.search(r"to its steady state or the cap of 30 steps \([01] of 1 at φ = 0\.71 ", text)
     for fig in (
         "conf_0.57.png",
         "conf_0.71.png",
@@ -424,7 +427,9 @@ def test_the_sensitivity_cases_are_the_tables_rows_and_the_pool_starts_the_slowe
     over = {(phi, label): ov for phi, label, ov in cases}
     assert over[(0.71, "dt_halved")]["dynamics.dt"] == cfg.dynamics.dt / 2
     assert over[(0.71, "dt_halved")]["run.max_steps"] == 2 * preset.max_steps
-    assert over[(0.80, "contact_rule_slide")]["run.max_steps"] == preset.frictionless_max_steps
+    assert over[(0.80, "contact_rule_slide")]["run.max_steps"] == preset.slide_max_steps
+    # the project push-back settles late: it runs to the main runs' steady state or cap
+    assert over[(0.80, "line_push_project")] == {"dynamics.line_push": "project"}
     assert over[(0.71, "pressure_x0.1")]["flow.pressure_drop"] == 0.1 * cfg.flow.pressure_drop
     assert "cell_length_2w" not in [c[1] for c in sensitivity_cases(preset, cfg, False)]
     # under the slide rule neither the slide case nor the project push-back is a comparison

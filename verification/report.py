@@ -76,9 +76,10 @@ class Preset:
     figure_porosities: tuple[float, ...] = (0.57, 0.71, 0.80)
     sensitivity_porosities: tuple[float, ...] = (0.71,)
     sensitivity_realizations: int = 2
-    #: step cap of the two cases that resolve contacts by the frictionless projection (the slide
-    #: rule, the ``project`` push-back): their grains keep sliding, so they never become steady
-    frictionless_max_steps: int = 20000
+    #: step cap of the slide rule's case: its grains keep sliding, so it does not become steady
+    #: (docs/contact_rules.md); the ``project`` push-back runs to ``max_steps`` like the main
+    #: runs (it settles late, docs/dynamics.md §3b)
+    slide_max_steps: int = 20000
     deltas: tuple[float, ...] = (0.001, 0.01, 0.03, 0.1)
     #: snapshots for the animations (run.snapshot_every)
     snapshot_every: int = 0
@@ -108,7 +109,7 @@ PRESETS = {
         realizations=2,
         porosities=(0.57, 0.64, 0.71, 0.76, 0.80),
         max_steps=4000,
-        frictionless_max_steps=2000,
+        slide_max_steps=2000,
         snapshot_every=100,
         wall_target_min=3.0,
     ),
@@ -133,7 +134,7 @@ PRESETS = {
         porosities=(0.57, 0.71, 0.80),
         max_steps=30,
         sensitivity_realizations=1,
-        frictionless_max_steps=30,
+        slide_max_steps=30,
         snapshot_every=10,
         deltas=(0.01, 0.1),
     ),
@@ -558,12 +559,12 @@ def sensitivity_cases(
 ) -> list[tuple[float, str, dict]]:
     """The sensitivity cases as ``(porosity, label, overrides of the preset's config)``, per
     porosity in the order of the page's table: the parameters first, then the modelling
-    choices (DESIGN §3.7–3.8), the slide rule (it never settles: its own stated cap, like the
-    ``project`` push-back) and Δt halved (twice the steps, twice the steady-state window).
+    choices (DESIGN §3.7–3.8), the slide rule (it does not settle: its own stated cap) and Δt
+    halved (twice the steps, twice the steady-state window).
     ``l2w_curve``: whether the l = 2w permeability curve exists."""
     frac = config.dynamics.max_step_fraction
     dp = config.flow.pressure_drop
-    frictionless_cap = min(preset.max_steps, preset.frictionless_max_steps)
+    slide_cap = min(preset.max_steps, preset.slide_max_steps)
     stop_rule = config.dynamics.contact_rule == "stop"
     per_phi: list[tuple[str, dict]] = [
         ("pressure_x10", {"flow.pressure_drop": 10 * dp}),
@@ -571,19 +572,14 @@ def sensitivity_cases(
         ("reservoirs_at_outermost_grains", {"flow.reservoir": "outermost_grains"}),
     ]
     if stop_rule and config.dynamics.line_push == "along_flow":
-        per_phi.append(
-            (
-                "line_push_project",
-                {"dynamics.line_push": "project", "run.max_steps": frictionless_cap},
-            )
-        )
+        per_phi.append(("line_push_project", {"dynamics.line_push": "project"}))
     if l2w_curve:
         per_phi.append(("cell_length_2w", {"curve": str(L2W_CURVE)}))
     if stop_rule:
         per_phi.append(
             (
                 "contact_rule_slide",
-                {"dynamics.contact_rule": "slide", "run.max_steps": frictionless_cap},
+                {"dynamics.contact_rule": "slide", "run.max_steps": slide_cap},
             )
         )
     per_phi.append(
@@ -600,9 +596,10 @@ def sensitivity_cases(
     return [(phi, label, ov) for phi in preset.sensitivity_porosities for label, ov in per_phi]
 
 
-#: the sensitivity cases whose runs take longest: slower steps (the frictionless projection's
-#: QPs, docs/dynamics.md) or twice the steps (Δt halved)
-SLOW_CASES = ("contact_rule_slide", "dt_halved", "line_push_project")
+#: the sensitivity cases whose runs take longest, longest first: slower steps (the frictionless
+#: projection's QPs, docs/dynamics.md) over more steps (the ``project`` push-back settles late),
+#: or twice the steps (Δt halved)
+SLOW_CASES = ("line_push_project", "contact_rule_slide", "dt_halved")
 
 
 def pool_order(cases: list[tuple[float, str, dict]]) -> list[tuple[float, str, dict]]:
@@ -750,9 +747,8 @@ def _study_comparison(phi: float, peaks_here: str) -> str:
 
 
 def _frictionless_study_sentence(project: bool = True) -> str:
-    """What the 20×20 contact-rule study and the 40×40 runs of docs/dynamics.md §3b say about
-    whether the slide rule (and, with ``project``, the project push-back) reach a steady
-    state, from the study's stored numbers."""
+    """What the 20×20 contact-rule study says about whether the slide rule (and, with
+    ``project``, the project push-back) reach a steady state, from its stored numbers."""
     from verification.contact_rules import GRAINS
 
     numbers = _contact_rule_study()
@@ -768,11 +764,19 @@ def _frictionless_study_sentence(project: bool = True) -> str:
     if not project:
         return text + "."
     stop_project = _study_steady(numbers, "stop_project")
-    return (
-        text + f"; with the `project` push-back {stop_project[0]} of {stop_project[1]} did, but "
-        "two 40×40 runs at φ = 0.71 were still moving by up to 1.1 d across the layer after "
-        "34000 steps (docs/dynamics.md §3b)."
-    )
+    return text + f"; with the `project` push-back {stop_project[0]} of {stop_project[1]} did."
+
+
+def _project_steady_sentence(sens_by_phi: dict) -> str:
+    """How many of the page's ``line_push_project`` runs became steady, per porosity ('' when
+    the case was not run)."""
+    parts = []
+    for phi, rows in sorted(sens_by_phi.items()):
+        for row in rows:
+            if row[0] == "line_push_project":
+                steady, runs = _row_runs(row)
+                parts.append(f"{steady} of {runs} at φ = {phi:.2f}")
+    return f" ({', '.join(parts)} became steady, at the steps the table gives)" if parts else ""
 
 
 def _wall_target_sentence(preset: Preset, makespan: dict, jobs: int, commits: int) -> str:
@@ -1462,10 +1466,11 @@ def _markdown(r: ReportData) -> str:
         "`line_push_project` resolves so only the grains the inlet overtakes, instead of "
         "pushing them along the flow (in the jammed layers examined most grains hang in chains "
         "from the inlet, docs/dynamics.md §3b). Both let touching grains slide past each "
-        "other. " + _frictionless_study_sentence() + " Both therefore run to at most "
-        f"{min(preset.max_steps, preset.frictionless_max_steps)} steps here, before a steady "
-        "state; for `line_push_project` a run to its steady state (if it has one at this "
-        "grid) is left undone, a limit of this page. The last column gives "
+        "other. " + _frictionless_study_sentence() + " The slide rule therefore runs to at "
+        f"most {min(preset.max_steps, preset.slide_max_steps)} steps here, before a steady "
+        "state; `line_push_project` runs as the main runs do, to its steady state or the cap "
+        f"of {preset.max_steps} steps" + _project_steady_sentence(r.sens_by_phi) + ". The last "
+        "column gives "
         f"the largest net displacement of a grain over the last steady-state window "
         f"({config.run.steady_window} steps) when they stop (steady: below "
         f"{config.run.steady_tol:g} d).",
