@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import os
 import signal
 import sys
 import threading
@@ -253,7 +254,7 @@ def resume_run(
         with deferred_signals():
             (out / SUMMARY).unlink(missing_ok=True)
             if config != stored:
-                write_text_atomic(out / CONFIG, config_to_toml(config))
+                rewrite_config(out, config)
             if changed is not None:
                 prov.setdefault("curve_changes", []).append(changed)
                 write_json_atomic(out / PROVENANCE, prov)
@@ -292,6 +293,16 @@ def moved_curve(out: str | Path, stored: SimulationConfig, wanted: SimulationCon
     return bool(recorded) and path.is_file() and sha256_of(path) == recorded
 
 
+def rewrite_config(out: str | Path, config: SimulationConfig) -> None:
+    """Write ``config`` to the run folder's ``config.toml`` (atomically), keeping the file's
+    access and modification times: its modification time marks when the run started (the
+    report's run times read it), which a raised cap or a moved curve does not change."""
+    path = Path(out) / CONFIG
+    times = path.stat()
+    write_text_atomic(path, config_to_toml(config))
+    os.utime(path, ns=(times.st_atime_ns, times.st_mtime_ns))
+
+
 def adopt_moved_curve(out: str | Path, wanted: SimulationConfig) -> bool:
     """Point the run folder's ``config.toml`` at ``wanted``'s curve path when
     :func:`moved_curve` holds (the provenance records the move under ``curve_moves``), so that
@@ -304,9 +315,7 @@ def adopt_moved_curve(out: str | Path, wanted: SimulationConfig) -> bool:
     move = {"from": stored.curve, "to": wanted.curve, "curve_sha256": recorded_curve_sha256(prov)}
     prov.setdefault("curve_moves", []).append(move)
     with deferred_signals():  # config.toml first: a provenance without the move is still true
-        write_text_atomic(
-            out / CONFIG, config_to_toml(stored.with_overrides({"curve": wanted.curve}))
-        )
+        rewrite_config(out, stored.with_overrides({"curve": wanted.curve}))
         write_json_atomic(out / PROVENANCE, prov)
     return True
 

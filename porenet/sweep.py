@@ -5,7 +5,8 @@ porosities than three-decimal ones get their exact decimal form, see :func:`run_
 rerun skips every finished run (one whose current ``summary.json`` says ``steady``, ``step cap``
 or ``layer torn``) and resumes interrupted ones from their checkpoints, so a sweep can be
 stopped and continued. A rerun with other options than the stored ones is refused, naming the
-keys; each run folder is locked while a process writes it, so two sweeps on one folder never
+keys (the same curve file at another path is no other option: the run takes the new path); each
+run folder is locked while a process writes it, so two sweeps on one folder never
 write the same run.
 """
 
@@ -166,19 +167,34 @@ def task_config(config: SimulationConfig, task: SweepTask) -> SimulationConfig:
     return _absolute_curve(cfg)
 
 
-def check_stored_config(config: SimulationConfig, task: SweepTask) -> None:
-    """Refuse a run folder that holds a run of another configuration, naming the keys. A curve
-    path that differs only in where the same file is (same SHA-256) is the same configuration
-    (:func:`porenet.runner.moved_curve`; :func:`run_task` then records the new path)."""
-    from porenet.runner import CONFIG, _describe, config_differences, holds_run, moved_curve
+def stored_differences(
+    config: SimulationConfig, task: SweepTask
+) -> tuple[SimulationConfig, SimulationConfig, list[str]] | None:
+    """The run folder's stored configuration, the requested one and the keys in which they
+    differ (None when the folder holds no run). A curve path that differs only in where the
+    same file is (same SHA-256) is no difference (:func:`porenet.runner.moved_curve`;
+    :func:`run_task` then records the new path)."""
+    from porenet.runner import CONFIG, config_differences, holds_run, moved_curve
 
     if not holds_run(task.folder):
-        return
+        return None
     stored = load_config(task.folder / CONFIG)
     wanted = task_config(config, task)
     keys = config_differences(stored, wanted)
     if "curve" in keys and moved_curve(task.folder, stored, wanted):
         keys.remove("curve")
+    return stored, wanted, keys
+
+
+def check_stored_config(config: SimulationConfig, task: SweepTask) -> None:
+    """Refuse a run folder that holds a run of another configuration, naming the keys (see
+    :func:`stored_differences`)."""
+    from porenet.runner import _describe
+
+    found = stored_differences(config, task)
+    if found is None:
+        return
+    stored, wanted, keys = found
     if keys:
         raise InputError(
             f"{str(task.folder)!r} holds a run of another configuration: "
@@ -207,16 +223,18 @@ def run_task(config: SimulationConfig, task: SweepTask) -> dict:
     try:
         with run_lock(task.folder):
             check_stored_config(config, task)
+            finished = is_finished(task.folder)  # also verifies the folder's files
+            resumable = (task.folder / CHECKPOINT).is_file()
             if holds_run(task.folder):
+                if not (finished or resumable):  # a summary without a checkpoint
+                    raise InputError(
+                        f"{str(task.folder)!r} holds a summary but no checkpoint; remove the folder"
+                    )
                 adopt_moved_curve(task.folder, task_config(config, task))
-            if is_finished(task.folder):
+            if finished:
                 return read_json(task.folder / SUMMARY) | {"skipped": True}
-            if (task.folder / CHECKPOINT).is_file():
+            if resumable:
                 return resume_run(task.folder, progress=None)
-            if holds_run(task.folder):  # a summary without a checkpoint: not a resumable run
-                raise InputError(
-                    f"{str(task.folder)!r} holds a summary but no checkpoint; remove the folder"
-                )
             return start_run(task_config(config, task), task.folder, progress=None)
     except BaseException:
         for folder in created:  # a task that wrote nothing leaves no empty folders

@@ -228,20 +228,61 @@ def test_extended_runs_equal_runs_started_with_the_longer_cap(tmp_path):
     assert np.array_equal(a, b)
     assert json.loads((tmp_path / "ext" / "summary.json").read_text())["steps"] == 14
     assert not list(tmp_path.glob("*.partial"))
+    # the copy's config.toml keeps the source's start time (the report's run times read it)
+    start = (tmp_path / "short" / "config.toml").stat().st_mtime_ns
+    assert (tmp_path / "ext" / "config.toml").stat().st_mtime_ns == start
     # an extension stopped after a checkpoint is resumed from it, not copied again
     for name in ("summary.json", "state_final.npz"):
         (tmp_path / "ext" / name).unlink()
     assert int(read_npz(tmp_path / "ext" / "checkpoint.npz")["step"]) == 12
+    (tmp_path / "ext" / "marker").write_text("")
     extend_runs([tmp_path / "short"], [tmp_path / "ext"], 14, jobs=1)
+    assert (tmp_path / "ext" / "marker").exists()
     assert np.array_equal(read_npz(tmp_path / "ext" / "state_final.npz")["positions"], b)
-    # a half-written copy left by a killed invocation is made again
-    (tmp_path / "ext2.partial").mkdir()
-    (tmp_path / "ext2.partial" / "junk").write_text("")
-    extend_runs(
-        [tmp_path / "short", tmp_path / "short"], [tmp_path / "ext", tmp_path / "ext2"], 14, jobs=2
-    )
-    assert np.array_equal(read_npz(tmp_path / "ext2" / "state_final.npz")["positions"], b)
-    assert not (tmp_path / "ext2" / "junk").exists() and not list(tmp_path.glob("*.partial"))
+    # an extension to another cap is refused, naming the key, and left as it is
+    with pytest.raises(InputError, match="run.max_steps = 14 vs 16"):
+        extend_runs([tmp_path / "short"], [tmp_path / "ext"], 16, jobs=1)
+    assert json.loads((tmp_path / "ext" / "summary.json").read_text())["steps"] == 14
+    # a half-written copy left by a killed invocation is made again, as is a target that is
+    # no run folder (a copy an older invocation left half-made)
+    for leftover in ("ext2.partial", "ext3"):
+        (tmp_path / leftover).mkdir()
+        (tmp_path / leftover / "junk").write_text("")
+    targets = [tmp_path / "ext", tmp_path / "ext2", tmp_path / "ext3"]
+    extend_runs([tmp_path / "short"] * 3, targets, 14, jobs=2)
+    for target in targets[1:]:
+        assert np.array_equal(read_npz(target / "state_final.npz")["positions"], b)
+        assert not (target / "junk").exists()
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def test_a_case_whose_cap_was_raised_resumes_its_capped_runs(tmp_path):
+    from porenet.io import read_npz
+    from porenet.params import SimulationConfig
+    from porenet.runner import start_run
+    from porenet.sweep import run_sweep, tasks_for
+    from verification.report import is_current, raise_step_caps
+
+    base = {"network.nx": 6, "network.ny": 6, "run.checkpoint_every": 4}
+    short = SimulationConfig().with_overrides({**base, "run.max_steps": 8})
+    long = SimulationConfig().with_overrides({**base, "run.max_steps": 14})
+    (task,) = tasks_for(tmp_path / "case", [0.6], 1, config=short)
+    run_sweep(short, [task])
+    start_run(long.with_overrides({"network.porosity": 0.6, "network.seed": 1}), tmp_path / "l")
+    (raised,) = tasks_for(tmp_path / "case", [0.6], 1, config=long)
+    assert not is_current(long, raised) and is_current(short, task)  # a page would say so
+    stamp = (task.folder / "config.toml").stat().st_mtime_ns
+    raise_step_caps(long, [raised])
+    assert (task.folder / "config.toml").stat().st_mtime_ns == stamp  # still the start time
+    run_sweep(long, [raised])
+    a = read_npz(task.folder / "state_final.npz")["positions"]
+    assert np.array_equal(a, read_npz(tmp_path / "l" / "state_final.npz")["positions"])
+    assert is_current(long, raised)
+    # another difference is not a raised cap: left for the sweep to refuse
+    other = long.with_overrides({"run.max_steps": 20, "flow.pressure_drop": 2.0})
+    (refused,) = tasks_for(tmp_path / "case", [0.6], 1, config=other)
+    raise_step_caps(other, [refused])
+    assert "max_steps = 14" in (task.folder / "config.toml").read_text()
 
 
 def test_the_paper_preset_is_the_papers_set_up_run_to_steady_state():
@@ -444,6 +485,7 @@ def test_the_sensitivity_cases_are_the_tables_rows_and_the_pool_starts_the_slowe
     order = [(phi, label) for phi, label, _ in pool_order(cases)]
     assert sorted(order) == sorted((phi, label) for phi, label, _ in cases)
     assert order[:6] == [(p, c) for c in SLOW_CASES for p in (0.80, 0.71)]
+    assert order[0] == (0.80, "line_push_project")  # the longest runs (they settle late)
     assert [p for p, _ in order[6:]] == [0.80] * 4 + [0.71] * 4
 
 

@@ -129,6 +129,7 @@ def test_a_moved_curve_file_with_the_same_content_is_the_same_run(tmp_path, caps
     (unfinished / "summary.json").unlink()  # a run stopped after its last checkpoint
     (unfinished / "state_final.npz").unlink()
     stamp = (finished / "summary.json").stat().st_mtime_ns
+    started = (finished / "config.toml").stat().st_mtime_ns
     new = tmp_path / "new" / "curve.json"
     new.parent.mkdir()
     shutil.move(old, new)
@@ -137,6 +138,7 @@ def test_a_moved_curve_file_with_the_same_content_is_the_same_run(tmp_path, caps
     assert porenet_main([*base, "--max-steps", "2", "--curve", str(new), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["finished"] == 2
     assert (finished / "summary.json").stat().st_mtime_ns == stamp  # reused, not recomputed
+    assert (finished / "config.toml").stat().st_mtime_ns == started  # still the start time
     for folder in (finished, unfinished):
         assert load_config(folder / "config.toml").curve == str(new)
         prov = json.loads((folder / "provenance.json").read_text())

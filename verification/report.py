@@ -38,9 +38,24 @@ from porenet.analysis import (
 )
 from porenet.curve import PermeabilityCurve
 from porenet.errors import InputError
-from porenet.io import provenance, read_json, read_npz, write_json_atomic, write_text_atomic
-from porenet.params import SimulationConfig, config_to_toml, load_config
-from porenet.sweep import SweepTask, is_finished, run_folder, run_sweep, tasks_for
+from porenet.io import (
+    provenance,
+    read_json,
+    read_npz,
+    run_lock,
+    write_json_atomic,
+    write_text_atomic,
+)
+from porenet.params import SimulationConfig, load_config
+from porenet.runner import CHECKPOINT, CONFIG, FINAL, SUMMARY, _curve_path, rewrite_config
+from porenet.sweep import (
+    SweepTask,
+    is_finished,
+    run_folder,
+    run_sweep,
+    stored_differences,
+    tasks_for,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the permeability curve of the cell of length l = 2w (a sensitivity case)
@@ -628,22 +643,48 @@ def extend_runs(sources: list[Path], targets: list[Path], max_steps: int, jobs: 
     checkpoint, and the next one resumes them where they stopped."""
     tasks = []
     for src, dst in zip(sources, targets, strict=True):
+        cfg = load_config(src / CONFIG)
+        # the curve path as the source's runs resolve it (a relative one is relative to src)
+        cfg = cfg.with_overrides({"curve": _curve_path(cfg, src), "run.max_steps": max_steps})
+        if dst.exists() and not ((dst / CONFIG).is_file() and (dst / CHECKPOINT).is_file()):
+            shutil.rmtree(dst)  # not a run folder: a copy an older invocation left half-made
         if not dst.exists():
             partial = dst.with_name(dst.name + ".partial")
             if partial.exists():
                 shutil.rmtree(partial)  # a copy that a killed invocation left half-written
-            shutil.copytree(src, partial, ignore=shutil.ignore_patterns(".porenet.lock"))
-            for name in ("summary.json", "state_final.npz"):
-                (partial / name).unlink(missing_ok=True)
-            raised = load_config(partial / "config.toml").with_overrides(
-                {"run.max_steps": max_steps}
-            )
-            write_text_atomic(partial / "config.toml", config_to_toml(raised))
+            # no summary or final state: a copy is never a finished run
+            ignore = shutil.ignore_patterns(".porenet.lock", SUMMARY, FINAL)
+            shutil.copytree(src, partial, ignore=ignore)
+            rewrite_config(partial, cfg)
             partial.rename(dst)
-        cfg = load_config(dst / "config.toml")
+        # a target that holds another extension (another cap) is refused, naming the key
         tasks.append(SweepTask(cfg.network.porosity, cfg.network.seed, dst, cfg))
     if tasks:
         run_sweep(tasks[0].config, tasks, jobs=jobs)
+
+
+def raise_step_caps(config: SimulationConfig, tasks: list[SweepTask]) -> None:
+    """Raise the step cap stored in the run folders of ``tasks`` that hold a run of the
+    requested configuration but for a lower ``run.max_steps`` (a preset's cap raised, a case
+    that now runs to the main cap): the sweep then resumes a capped run from its last
+    checkpoint (bit-identical to one started with that cap) and reuses a steady one, which
+    would have stopped at the same step. Any other difference is left for the sweep to refuse."""
+    for task in tasks:
+        found = stored_differences(config, task)
+        if found is None:
+            continue
+        stored, wanted, keys = found
+        if keys == ["run.max_steps"] and stored.run.max_steps < wanted.run.max_steps:
+            with run_lock(task.folder):
+                rewrite_config(
+                    task.folder, stored.with_overrides({"run.max_steps": wanted.run.max_steps})
+                )
+
+
+def is_current(config: SimulationConfig, task: SweepTask) -> bool:
+    """Whether the task's folder holds a finished run of the requested configuration."""
+    found = stored_differences(config, task)
+    return found is not None and not found[2] and is_finished(task.folder)
 
 
 def run_makespan(runs: Path, since: float | None = None) -> dict:
@@ -928,13 +969,15 @@ def build_report(
     # alone with a long run at the end
     main_tasks = tasks_for(main_runs, sorted(preset.porosities, reverse=True), preset.realizations)
     if existing_runs_only:
-        missing = [t.folder for t in main_tasks if not is_finished(t.folder)]
+        missing = [t.folder for t in main_tasks if not is_current(config, t)]
         if missing:
             raise InputError(
-                f"{len(missing)} of the {len(main_tasks)} main runs are not finished (e.g. "
-                f"{str(missing[0])!r}); run the report without --existing-runs-only first"
+                f"{len(missing)} of the {len(main_tasks)} main runs are not finished with the "
+                f"preset's configuration (e.g. {str(missing[0])!r}); run the report without "
+                "--existing-runs-only first"
             )
     else:
+        raise_step_caps(config, main_tasks)
         run_sweep(config, main_tasks, jobs=jobs)
 
     # 2. analysis -----------------------------------------------------------------------------
@@ -1035,22 +1078,15 @@ def build_report(
     sens_not_run: list[str] = []
     cases = sensitivity_cases(preset, config, L2W_CURVE.is_file())
 
-    def case_folders(phi: float, label: str) -> list[Path]:
-        return [run_folder(runs / "sensitivity" / label, phi, s) for s in sens_seeds]
+    def case_tasks(phi: float, label: str, overrides: dict) -> list[SweepTask]:
+        case = config.with_overrides(overrides)
+        return tasks_for(runs / "sensitivity" / label, [phi], len(sens_seeds), config=case)
 
     if not existing_runs_only:
         # every case of every porosity in one pool (a pool per case idles a job whenever its
         # runs differ in length), the slowest first
-        tasks = [
-            task
-            for phi, label, overrides in pool_order(cases)
-            for task in tasks_for(
-                runs / "sensitivity" / label,
-                [phi],
-                len(sens_seeds),
-                config=config.with_overrides(overrides),
-            )
-        ]
+        tasks = [t for phi, label, ov in pool_order(cases) for t in case_tasks(phi, label, ov)]
+        raise_step_caps(config, tasks)
         if tasks:
             run_sweep(config, tasks, jobs=jobs)
 
@@ -1060,12 +1096,14 @@ def build_report(
         base_folders = [run_folder(main_runs, phi, s) for s in sens_seeds]
         sens_steps[phi] = {"reference": _mean_steady_steps(base_folders)}
         rows = [_sens_row("reference", base_folders, d, lx_of[phi])]
-        labels = [label for p, label, _ in cases if p == phi]
+        labelled = [(label, ov) for p, label, ov in cases if p == phi]
         # whether the cap is late enough: the capped main runs continued to twice the cap
-        extend = any(_summary(f)["status"] != "steady" for f in base_folders)
-        for label in labels + (["step_cap_x2"] if extend else []):
-            folders = case_folders(phi, label)
-            if existing_runs_only and not all(is_finished(f) for f in folders):
+        if any(_summary(f)["status"] != "steady" for f in base_folders):
+            labelled.append(("step_cap_x2", {"run.max_steps": 2 * preset.max_steps}))
+        for label, overrides in labelled:
+            tasks = case_tasks(phi, label, overrides)
+            folders = [t.folder for t in tasks]
+            if existing_runs_only and not all(is_current(config, t) for t in tasks):
                 sens_not_run.append(f"`{label}` at φ = {phi:.2f}")
                 continue
             if label == "step_cap_x2" and not existing_runs_only:
