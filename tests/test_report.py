@@ -553,12 +553,27 @@ def test_the_page_states_the_presets_wall_time_target():
 
     paper, tiny = PRESETS["paper"], PRESETS["tiny"]
     assert paper.wall_target_min == 30.0 and tiny.wall_target_min is None
-    assert _wall_target_sentence(tiny, {"busy_s": 1e6}, 2, 1) == ""
-    met = _wall_target_sentence(paper, {"busy_s": 1500.0}, 2, 1)
+    one = {"makespan_s": 1510.0}  # one sitting: the first start to the last end ≈ busy time
+    assert _wall_target_sentence(tiny, {"busy_s": 1e6, "makespan_s": 1e6}, 2, 1) == ""
+    met = _wall_target_sentence(paper, {"busy_s": 1500.0} | one, 2, 1)
     assert met == " The target for this preset is at most 30 min with 2 jobs: met."
-    missed = _wall_target_sentence(paper, {"busy_s": 5400.0}, 2, 2)
+    missed = _wall_target_sentence(paper, {"busy_s": 5400.0, "makespan_s": 5400.0}, 2, 2)
     assert "not met: 3.0 times as long" in missed and "2 commits, in several sittings" in missed
-    assert "just above it (31.5 min)" in _wall_target_sentence(paper, {"busy_s": 1890.0}, 2, 1)
+    near = _wall_target_sentence(paper, {"busy_s": 1890.0, "makespan_s": 1900.0}, 2, 1)
+    assert near.endswith("just above it (31.5 min).")
+    # one commit, but runs resumed hours later: not one measurement either
+    resumed = _wall_target_sentence(paper, {"busy_s": 5400.0, "makespan_s": 13000.0}, 2, 1)
+    assert "computed in several sittings, some resumed in a later one" in resumed
+
+
+def test_a_sensitivity_rows_settling_in_words():
+    from verification.report import _settled
+
+    row = ["case", "60°", 10.0, 100, "2/2 (steps 62706, 63380)"]
+    assert _settled(row) == "both runs steady"
+    assert _settled(row[:4] + ["0/2 (steps 20000, 20000); at the end …"]) == "capped, still moving"
+    assert _settled(row[:4] + ["1/2 (steps 900, 20000)"]) == "1 of 2 runs steady, the rest capped"
+    assert _settled(row[:4] + ["5/5 (steps …)"]) == "every run steady"
 
 
 def _peaks(*angles):

@@ -834,12 +834,18 @@ def _wall_target_sentence(preset: Preset, makespan: dict, jobs: int, commits: in
         verdict = f"just above it ({busy:.1f} min)"
     else:
         verdict = f"not met: {ratio:.1f} times as long"
-    sittings = (
-        f" (the runs were made by {commits} commits, in several sittings, so that time is a "
-        "sum over them, not one measurement)"
-        if commits > 1
-        else ""
-    )
+    if commits > 1:
+        sittings = (
+            f" (the runs were made by {commits} commits, in several sittings, so that time is "
+            "a sum over them, not one measurement)"
+        )
+    elif makespan["makespan_s"] > 1.1 * makespan["busy_s"]:  # pauses: runs resumed later
+        sittings = (
+            " (the runs were computed in several sittings, some resumed in a later one, so "
+            "that time is a sum over them, not one measurement)"
+        )
+    else:
+        sittings = ""
     return (
         f" The target for this preset is at most {target:g} min with {jobs} jobs: {verdict}"
         f"{sittings}."
@@ -1798,7 +1804,8 @@ def _discussion(
             project_angles = _row_angles(project) if project else []
             also = (
                 " It appears too when only the grains the inlet overtakes slide "
-                f"(`line_push_project`, peaks {project[1]}): in the jammed layers we "
+                f"(`line_push_project`, peaks {project[1]}; {_settled(project)}): in the "
+                "jammed layers we "
                 "examined (docs/dynamics.md §3b) most grains hang in chains from the inlet, "
                 "so that can be most of the layer."
                 if any(abs(a - 60.0) <= 10.0 for a in project_angles)
@@ -1806,7 +1813,7 @@ def _discussion(
             )
             parts.append(
                 "The paper's 60° at φ = 0.71 appears in these runs under frictionless sliding "
-                f"(peaks {rule[1]}; capped, still moving), not under the stop rule (peaks "
+                f"(peaks {rule[1]}; {_settled(rule)}), not under the stop rule (peaks "
                 f"{ref[1]}). A plausible mechanism, not shown by these runs: with the stop rule "
                 "a grain halts where it meets the grain ahead of it, so contacts form along "
                 "the direction of motion and chains line up with the flow (90°), while grains "
@@ -2106,6 +2113,16 @@ def _row_runs(row: list) -> tuple[int, int]:
     """(steady runs, runs) of a sensitivity row, from its "k/n (steps …)" column."""
     m = re.match(r"\s*(\d+)/(\d+)", str(row[4]))
     return (int(m.group(1)), int(m.group(2))) if m else (0, 0)
+
+
+def _settled(row: list) -> str:
+    """Whether a sensitivity row's runs became steady, in words."""
+    steady, runs = _row_runs(row)
+    if runs and steady == runs:
+        return "every run steady" if runs > 2 else ("both runs steady" if runs == 2 else "steady")
+    if steady == 0:
+        return "capped, still moving"
+    return f"{steady} of {runs} runs steady, the rest capped"
 
 
 def _place_in_range(value: float, lo: float, hi: float) -> str:
