@@ -635,7 +635,8 @@ def pool_order(cases: list[tuple[float, str, dict]]) -> list[tuple[float, str, d
 def extend_runs(sources: list[Path], targets: list[Path], max_steps: int, jobs: int) -> None:
     """Continue copies of the finished runs ``sources`` to ``max_steps`` in ``targets``
     (resumed from their last checkpoint: bit-identical to runs started with that cap). Targets
-    that already hold a finished run are kept; the sources are never changed.
+    that already hold a finished run of that cap are kept, one of another cap is refused
+    (naming the key); the sources are never changed.
 
     A target is the source copied whole (into a ``.partial`` folder, then renamed) with the
     cap raised in its ``config.toml``; the copies then run in the sweep's pool
