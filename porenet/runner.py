@@ -277,6 +277,20 @@ def recorded_curve_sha256(prov: dict) -> str | None:
     return recorded
 
 
+def curve_difference(out: str | Path, wanted: SimulationConfig) -> str:
+    """Why ``wanted``'s curve file is not the run's, for a refusal message: its SHA-256 differs
+    from the one the run recorded, or the run recorded none (or the file is missing)."""
+    out = Path(out)
+    prov = read_json(out / PROVENANCE) if (out / PROVENANCE).is_file() else None
+    recorded = recorded_curve_sha256(prov) if isinstance(prov, dict) else None
+    path = Path(_curve_path(wanted, out)) if wanted.curve else None
+    if not recorded:
+        return "the run folder records no SHA-256 of its curve to compare the file with"
+    if path is None or not path.is_file():
+        return "the requested curve file does not exist"
+    return f"the requested file's SHA-256 {sha256_of(path)[:12]}… is not the run's {recorded[:12]}…"
+
+
 def moved_curve(out: str | Path, stored: SimulationConfig, wanted: SimulationConfig) -> bool:
     """Whether ``wanted`` differs from the run's ``stored`` configuration in where its curve
     file is and not in what it holds: both name a curve, the paths differ, and the file at the

@@ -189,16 +189,19 @@ def stored_differences(
 def check_stored_config(config: SimulationConfig, task: SweepTask) -> None:
     """Refuse a run folder that holds a run of another configuration, naming the keys (see
     :func:`stored_differences`)."""
-    from porenet.runner import _describe
+    from porenet.runner import _describe, curve_difference
 
     found = stored_differences(config, task)
     if found is None:
         return
     stored, wanted, keys = found
     if keys:
+        why = ""
+        if "curve" in keys and stored.curve and wanted.curve:
+            why = f" ({curve_difference(task.folder, wanted)})"
         raise InputError(
             f"{str(task.folder)!r} holds a run of another configuration: "
-            f"{_describe(stored, wanted, keys)} (stored vs requested); use another --out, "
+            f"{_describe(stored, wanted, keys)} (stored vs requested){why}; use another --out, "
             "or the stored options"
         )
 

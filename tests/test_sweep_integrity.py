@@ -153,3 +153,12 @@ def test_a_moved_curve_file_with_the_same_content_is_the_same_run(tmp_path, caps
     assert porenet_main([*base, "--max-steps", "2", "--curve", str(other)]) == 2
     err = capsys.readouterr().err
     assert "another configuration" in err and f"curve = {str(new)!r} vs {str(other)!r}" in err
+    assert "the requested file's SHA-256" in err and "is not the run's" in err
+    # a run folder whose provenance records no curve hash cannot recognise a moved file
+    prov = json.loads((finished / "provenance.json").read_text())
+    prov["curve_sha256"] = None
+    (finished / "provenance.json").write_text(json.dumps(prov))
+    moved = tmp_path / "moved.json"
+    shutil.copy(new, moved)
+    assert porenet_main([*base, "--max-steps", "2", "--curve", str(moved)]) == 2
+    assert "records no SHA-256 of its curve" in capsys.readouterr().err
