@@ -354,6 +354,17 @@ def _histogram_panel(
 # --------------------------------------------------------------------------------------------
 
 
+def _fit_grid(a: float, b: float, lo: float, hi: float, points: int = 400) -> np.ndarray | None:
+    """φ from ``lo`` to ``hi``, or to just below the divergence exp(−a/b) of
+    (a + b ln φ)⁻¹ where that comes first; None when nothing is left."""
+    top = hi
+    if b < 0:  # the model diverges at exp(-a/b) from below
+        top = min(hi, float(np.exp(-a / b)) - 1e-3)
+    if top <= lo:
+        return None
+    return np.linspace(lo, top, points)
+
+
 def fit_band(
     fit: InverseLogFit, lo: float, hi: float, points: int = 400
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -367,12 +378,9 @@ def fit_band(
     cov = np.asarray(fit.cov, dtype=np.float64)
     if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
         return None
-    top = hi
-    if fit.b < 0:
-        top = min(hi, float(np.exp(-fit.a / fit.b)) - 1e-3)
-    if top <= lo:
+    xs = _fit_grid(fit.a, fit.b, lo, hi, points)
+    if xs is None:
         return None
-    xs = np.linspace(lo, top, points)
     g = np.column_stack([np.ones_like(xs), np.log(xs)])
     y = g @ np.array([fit.a, fit.b])
     keep = y > 0
@@ -413,12 +421,9 @@ def plot_kappa_vs_porosity(
     hi = float(p.max()) + 0.02
 
     def curve(a: float, b: float, **kw: object) -> None:
-        top = hi
-        if b < 0:  # model diverges at exp(-a/b) from below
-            top = min(hi, np.exp(-a / b) - 1e-3)
-        if top <= lo:
+        xs = _fit_grid(a, b, lo, hi)
+        if xs is None:
             return
-        xs = np.linspace(lo, top, 400)
         ys = 1.0 / (a + b * np.log(xs))
         ys[ys <= 0] = np.nan
         ax.plot(xs, ys, **kw)  # type: ignore[arg-type]
