@@ -209,7 +209,18 @@ def _summary_lines(summary: dict, out: str | Path) -> list[str]:
         f"porosity {summary['porosity']}, {summary['grains']} grains, seed {summary['seed']}",
         f"κ_macro = {summary['kappa_macro']:.6g} m²  (κ_macro/κ0 = {summary['kappa_over_kappa0']:.6g})",
         f"touching pairs: {summary['touching_pairs']}",
+        _run_time_line(summary),
     ]
+
+
+def _run_time_line(summary: dict) -> str:
+    from porenet.runner import run_time_of
+
+    took = run_time_of(summary)
+    covered = "all sittings" if took.complete else f"the last {took.steps:.0f} steps"
+    speed = summary.get("steps_per_s")
+    sitting = f", this sitting {speed:.0f} steps/s" if speed else ""
+    return f"run time: {took.seconds:.1f} s over {covered}{sitting}"
 
 
 class _Parser(argparse.ArgumentParser):

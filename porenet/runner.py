@@ -639,7 +639,7 @@ def deferred_signals() -> Iterator[list[int]]:
 
 def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
     t0 = time.perf_counter()
-    start_step = sim.state.step
+    start_step, earlier = sim.state.step, sim.run_time_s  # the checkpoint's run time
     status = "step cap"
     # the whole stop, final files included, inside stop_requests: a signal between the run
     # and the held-back writing of the final files does not kill the process
@@ -681,6 +681,7 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
                     status=status,
                     wall_time=wall,
                     steps_this_session=sim.state.step - start_step,
+                    run_time=earlier + wall,
                 )
         except KeyboardInterrupt:  # held back: the run is complete, but a sweep stops here
             if not request.pending:
@@ -690,9 +691,19 @@ def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
 
 
 def finish(
-    sim: Simulation, out: Path, *, status: str, wall_time: float, steps_this_session: int
+    sim: Simulation,
+    out: Path,
+    *,
+    status: str,
+    wall_time: float,
+    steps_this_session: int,
+    run_time: float,
 ) -> dict:
-    """Write the final state, time series and summary (also after an interruption)."""
+    """Write the final state, time series and summary (also after an interruption).
+
+    ``wall_time``: this sitting's; ``run_time``: the run's over its sittings (the run time the
+    checkpoint it resumed from recorded, plus ``wall_time``), i.e. what one sitting from
+    ``sim.run_time_from_step`` would have taken."""
     from porenet.analysis import relative_drift, touching_pairs
 
     st = sim.state
@@ -741,12 +752,40 @@ def finish(
         ),
         "contact_rule": cfg.dynamics.contact_rule,
         "line_push": cfg.dynamics.line_push,
+        # this sitting's wall time and speed, and the run's computing time over its sittings
         "wall_time_s": wall_time,
         "steps_per_s": steps_this_session / wall_time if wall_time > 0 else None,
+        "run_time_s": run_time,
+        "run_time_from_step": sim.run_time_from_step,
         "timings_s": dict(sim.timings),
     }
     write_json_atomic(out / SUMMARY, summary)
     return summary
+
+
+@dataclass(frozen=True)
+class RunTime:
+    """A finished run's computing time (s) over ``steps`` of its steps, sittings summed;
+    ``complete``: those are all its steps (else the run was resumed from a checkpoint written
+    before runs carried their time, and only the steps since are counted)."""
+
+    seconds: float
+    steps: float
+    complete: bool
+
+
+def run_time_of(summary: dict) -> RunTime:
+    """The run time a ``summary.json`` records: ``run_time_s`` over the steps since
+    ``run_time_from_step``, or, in a summary written before runs carried their time, the last
+    sitting's ``wall_time_s`` over ``steps_per_s`` × ``wall_time_s`` steps (complete only if
+    that sitting made all the steps)."""
+    steps = int(summary.get("steps") or 0)
+    if summary.get("run_time_s") is not None:
+        start = int(summary.get("run_time_from_step") or 0)
+        return RunTime(float(summary["run_time_s"]), steps - start, start == 0)
+    wall = float(summary.get("wall_time_s") or 0.0)
+    made = float(summary.get("steps_per_s") or 0.0) * wall
+    return RunTime(wall, made, round(made) >= steps > 0)
 
 
 def _finite_or_none(value: float) -> float | None:

@@ -109,8 +109,14 @@ class Simulation:
         self.stop_reason: str | None = None
         #: steps on which the flip repair fell back to a full triangulation
         self.fallbacks = 0
-        #: wall time (s) spent in each part of the step, summed over the steps of this session
+        #: wall time (s) spent in each part of the step, summed over the steps since
+        #: ``run_time_from_step`` (carried across sittings by the checkpoint)
         self.timings = dict.fromkeys(TIMING_KEYS, 0.0)
+        #: wall time (s) of :meth:`run` over those steps, sittings summed: what one sitting
+        #: from ``run_time_from_step`` would have taken (0 for a run started here; a checkpoint
+        #: written before runs carried their time starts the count at its step)
+        self.run_time_s = 0.0
+        self.run_time_from_step = self.state.step
 
     def reset_solver(self) -> None:
         """Start the pressure solver afresh (its lagged factorisation and warm start)."""
@@ -240,12 +246,17 @@ class Simulation:
         on_step: Callable[[Simulation, StepDiagnostics], None] | None = None,
         should_checkpoint: Callable[[Simulation], None] | None = None,
     ) -> str:
-        """Step until steady or ``max_steps``; returns ``'steady'`` or ``'step cap'``."""
+        """Step until steady or ``max_steps``; returns ``'steady'`` or ``'step cap'``.
+
+        ``run_time_s`` grows by the wall time of each step and its ``on_step`` (a checkpoint
+        records the time up to its step, so a resumed run counts the steps it recomputes once)."""
         cfg = self.config
+        earlier, t0 = self.run_time_s, time.perf_counter()
         while self.state.step < cfg.run.max_steps:
             diag = self.step()
             if on_step is not None:
                 on_step(self, diag)
+            self.run_time_s = earlier + (time.perf_counter() - t0)
             if should_checkpoint is not None and self.state.step % cfg.run.checkpoint_every == 0:
                 should_checkpoint(self)
             if self.is_steady:
@@ -264,6 +275,9 @@ class Simulation:
             "diameter": np.array(self.diameter),
             "box": np.array([self.lx, self.ly]),
             "monitor": self.monitor.state_array(),
+            "run_time_s": np.array(self.run_time_s),
+            "run_time_from_step": np.array(self.run_time_from_step),
+            "timings_s": np.array([self.timings[k] for k in TIMING_KEYS]),
         }
         for f in dataclasses.fields(tri):
             arrays["tri_" + f.name] = np.asarray(getattr(tri, f.name))
@@ -295,9 +309,26 @@ class Simulation:
             raise InputError(f"checkpoint is missing the array {exc.args[0]!r}") from None
         sim = cls(config, curve=curve, state=state, triangulation=tri)
         sim.monitor.load_state_array(arrays["monitor"])
+        if "run_time_s" in arrays:  # absent from checkpoints written before runs carried it
+            sim._load_run_time(arrays)
         for key in SERIES:
             sim.series[key] = list(arrays["series_" + key])
         return sim
+
+    def _load_run_time(self, arrays: dict[str, np.ndarray]) -> None:
+        try:
+            run_time, start = float(arrays["run_time_s"]), int(arrays["run_time_from_step"])
+            timings = np.asarray(arrays["timings_s"], dtype=float)
+        except KeyError as exc:
+            raise InputError(f"checkpoint is missing the array {exc.args[0]!r}") from None
+        if timings.shape != (len(TIMING_KEYS),) or not 0 <= start <= self.state.step:
+            raise InputError(
+                f"checkpoint's run time is damaged: timings_s has shape {timings.shape} (allowed "
+                f"({len(TIMING_KEYS)},)), run_time_from_step = {start} (allowed 0 to the "
+                f"checkpoint's step {self.state.step})"
+            )
+        self.run_time_s, self.run_time_from_step = run_time, start
+        self.timings = dict(zip(TIMING_KEYS, timings.tolist(), strict=True))
 
 
 def grain_reynolds_number(config: SimulationConfig, speed: float) -> float:

@@ -417,20 +417,27 @@ def test_steps_to_steady_carry_their_range_and_the_papers_place_in_it():
 
 
 def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(tmp_path):
-    from verification.report import run_time_by_part
+    from verification.report import _time_section, run_time_by_part
 
-    def run(rel, wall, steps_done, **timings):
+    def run(rel, wall, steps_done, steps, run_time=None, **timings):
         folder = tmp_path / rel
         folder.mkdir(parents=True)
-        summary = {"wall_time_s": wall, "steps_per_s": steps_done / wall, "timings_s": timings}
-        (folder / "summary.json").write_text(json.dumps(summary))
+        summary = {"steps": steps, "wall_time_s": wall, "steps_per_s": steps_done / wall}
+        if run_time is not None:  # a summary that carries the run time over sittings
+            summary |= {"run_time_s": run_time[0], "run_time_from_step": run_time[1]}
+        (folder / "summary.json").write_text(json.dumps(summary | {"timings_s": timings}))
 
-    run("main/phi_0.570/seed_0001", 10.0, 1000, pressure=6.0, contacts=3.0)
-    run("main/phi_0.570/seed_0002", 30.0, 2000, pressure=20.0, contacts=9.0)
-    run("sensitivity/contact_rule_slide/phi_0.710/seed_0001", 60.0, 500, pressure=5.0,
+    # older summaries: one sitting
+    run("main/phi_0.570/seed_0001", 10.0, 1000, 1000, pressure=6.0, contacts=3.0)
+    run("sensitivity/contact_rule_slide/phi_0.710/seed_0001", 60.0, 500, 500, pressure=5.0,
         contacts=54.0)  # fmt: skip
-    # a resumed run: its steps are the ones of its last sitting (steps_per_s × wall time)
-    run("sensitivity/step_cap_x2/phi_0.710/seed_0001", 20.0, 400, pressure=15.0, contacts=4.0)
+    # a run in two sittings (18 s, then 12 s) that carried its run time: all 2000 steps count
+    run("main/phi_0.570/seed_0002", 12.0, 800, 2000, (30.0, 0), pressure=20.0, contacts=9.0)
+    # an older resumed run: its steps are the ones of its last sitting (steps_per_s × wall time)
+    run("sensitivity/step_cap_x2/phi_0.710/seed_0001", 20.0, 400, 1000, pressure=15.0,
+        contacts=4.0)  # fmt: skip
+    # resumed by this code from an older checkpoint at step 600: the 400 steps since count
+    run("sensitivity/step_cap_x2/phi_0.800/seed_0001", 5.0, 100, 1000, (16.0, 600))
     (tmp_path / "main" / "phi_0.600" / "seed_0001").mkdir(parents=True)  # unfinished: no summary
     parts = run_time_by_part(tmp_path)
     assert [r["part"] for r in parts] == ["contact_rule_slide", "main", "step_cap_x2"]
@@ -438,7 +445,12 @@ def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(
     assert main["runs"] == 2 and main["run_s"] == 40.0 and main["steps"] == 3000
     assert main["steps_per_s"] == 75.0 and main["split_s"] == {"pressure": 26.0, "contacts": 12.0}
     assert main["largest"] == "pressure" and slide["largest"] == "contacts"
-    assert cap["steps"] == 400 and slide["share"] == 0.5
+    assert main["partial"] == 0 and slide["partial"] == 0
+    assert cap["steps"] == 800 and cap["run_s"] == 36.0 and cap["partial"] == 2
+    assert slide["share"] == 60.0 / 136.0
+    text = "\n".join(_time_section(parts, 2))
+    assert "2 of the runs were resumed from checkpoints written before runs carried" in text
+    assert "counts all of them" in "\n".join(_time_section([main], 2))
     assert run_time_by_part(tmp_path / "nothing") == []
     # a damaged summary is a run of unknown time (as run_makespan counts it), not an error
     damaged = tmp_path / "sensitivity" / "contact_rule_slide" / "phi_0.800" / "seed_0001"

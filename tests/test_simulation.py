@@ -182,6 +182,9 @@ def test_cli_run_resume_show_export(tmp_path, capsys):
     shown = json.loads(capsys.readouterr().out)
     assert (out / "configuration.png").stat().st_size > 1000
     assert (out / "network.vtp").is_file() and shown["steps"] == 20
+    assert porenet_main(["show", str(out)]) == 0  # the text form: both sittings' run time
+    text = capsys.readouterr().out
+    assert "run time: " in text and " s over all sittings, this sitting " in text
     assert porenet_main(["export", str(out)]) == 0
     assert (out / "network_openpnm.npz").is_file()
 
@@ -208,6 +211,66 @@ def test_interrupt_and_off_checkpoint_cap_still_resume_identically(tmp_path):
     b = np.load(tmp_path / "part" / "state_final.npz")
     np.testing.assert_array_equal(a["positions"], b["positions"])
     np.testing.assert_array_equal(a["velocities"], b["velocities"])
+
+
+def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
+    """A resumed run's ``run_time_s`` adds the time its checkpoint recorded to the new sitting;
+    a checkpoint written before runs carried their time starts the count at its step."""
+    import time
+
+    from porenet.io import read_npz, write_npz_atomic
+    from porenet.runner import run_time_of
+
+    pause = 0.01
+
+    class SlowThenCtrlC:  # a known minimum time per step, then Ctrl-C at step 33
+        def __call__(self, sim, diag):
+            time.sleep(pause)
+            if sim.state.step == 33:
+                raise KeyboardInterrupt
+
+        def close(self):
+            pass
+
+    out = tmp_path / "r"
+    first = start_run(small_config(), out, progress=SlowThenCtrlC())
+    assert first["steps"] == 33 and first["run_time_s"] == first["wall_time_s"]
+    assert first["run_time_from_step"] == 0
+    at_20 = read_npz(out / "checkpoint.npz")
+    assert int(at_20["step"]) == 20 and int(at_20["run_time_from_step"]) == 0
+    assert 20 * pause <= float(at_20["run_time_s"]) < first["wall_time_s"]
+
+    second = resume_run(out, progress=None)  # steps 20 to 60 again, without pauses
+    assert second["steps"] == 60 and second["run_time_from_step"] == 0
+    assert second["run_time_s"] == pytest.approx(float(at_20["run_time_s"]) + second["wall_time_s"])
+    assert second["run_time_s"] < first["wall_time_s"] + second["wall_time_s"]  # 20–33 once
+    from porenet.simulation import TIMING_KEYS
+
+    for k, earlier in zip(TIMING_KEYS, at_20["timings_s"], strict=True):
+        assert second["timings_s"][k] > earlier  # the split too is summed over the sittings
+    took = run_time_of(second)
+    assert took.complete and took.steps == 60 and took.seconds == second["run_time_s"]
+
+    # a checkpoint of older code (no run time): only the steps since it are counted
+    arrays = read_npz(out / "checkpoint.npz")
+    assert int(arrays["step"]) == 60
+    for key in ("run_time_s", "run_time_from_step", "timings_s"):
+        del arrays[key]
+    write_npz_atomic(out / "checkpoint.npz", **arrays)
+    third = resume_run(out, progress=None, max_steps=80)
+    assert third["run_time_from_step"] == 60 and third["run_time_s"] == third["wall_time_s"]
+    took = run_time_of(third)
+    assert not took.complete and took.steps == 20
+
+
+def test_run_time_of_an_older_summary_is_its_last_sitting():
+    from porenet.runner import run_time_of
+
+    whole = run_time_of({"steps": 300, "wall_time_s": 3.0, "steps_per_s": 100.0})
+    assert (whole.seconds, whole.steps, whole.complete) == (3.0, 300.0, True)
+    resumed = run_time_of({"steps": 300, "wall_time_s": 1.0, "steps_per_s": 100.0})
+    assert (resumed.seconds, resumed.steps, resumed.complete) == (1.0, 100.0, False)
+    assert run_time_of({}).seconds == 0.0 and not run_time_of({}).complete
 
 
 def test_a_run_whose_network_cannot_be_built_stops_cleanly(tmp_path, monkeypatch):

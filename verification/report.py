@@ -47,7 +47,15 @@ from porenet.io import (
     write_text_atomic,
 )
 from porenet.params import SimulationConfig, load_config
-from porenet.runner import CHECKPOINT, CONFIG, FINAL, SUMMARY, _curve_path, rewrite_config
+from porenet.runner import (
+    CHECKPOINT,
+    CONFIG,
+    FINAL,
+    SUMMARY,
+    _curve_path,
+    rewrite_config,
+    run_time_of,
+)
 from porenet.sweep import (
     SweepTask,
     is_finished,
@@ -273,7 +281,7 @@ def _porosity_stats(config: SimulationConfig, out: Path, porosities, seeds) -> d
             "steady": int(sum(s["status"] == "steady" for s in summaries)),
             **_steady_steps(summaries),
             "runs": len(summaries),
-            "wall_time_s": float(sum(s["wall_time_s"] for s in summaries)),
+            "run_time_s": float(sum(run_time_of(s).seconds for s in summaries)),
             "touching_pairs_mean": float(np.mean([s["touching_pairs"] for s in summaries])),
             "kappa_drift_last_quarter": float(
                 np.mean([_kappa_drift(run_folder(out, phi, s)) for s in seeds])
@@ -857,9 +865,10 @@ def run_time_by_part(runs: Path) -> list[dict]:
     """Where the computing time of the finished runs under ``runs`` went: one row per part of
     the report (``main``, each sensitivity case), largest run time first.
 
-    Each row: ``runs``; ``run_s`` (the runs' ``wall_time_s`` summed; a resumed run counts its
-    last sitting only) and its ``share`` of all parts; ``steps`` computed in those sittings
-    (``steps_per_s`` × ``wall_time_s`` of each run) and ``steps_per_s`` over the part;
+    Each row: ``runs``; ``run_s`` (the runs' run times summed, sittings included:
+    :func:`porenet.runner.run_time_of`) and its ``share`` of all parts; ``steps`` those times
+    cover and ``steps_per_s`` over the part; ``partial``, the runs whose time covers only
+    part of their steps (resumed from a checkpoint written before runs carried their time);
     ``split_s``, the parts of the step (``timings_s``) summed over the runs, and ``largest``,
     the name of the largest of them."""
     parts: dict[str, dict] = {}
@@ -869,11 +878,14 @@ def run_time_by_part(runs: Path) -> list[dict]:
         summary = read_json(f)
         if not isinstance(summary, dict):
             summary = {}  # a damaged summary: a run of unknown time (run_makespan counts it too)
-        wall = float(summary.get("wall_time_s") or 0.0)
-        row = parts.setdefault(name, {"part": name, "runs": 0, "run_s": 0.0, "steps": 0.0})
+        took = run_time_of(summary)
+        row = parts.setdefault(
+            name, {"part": name, "runs": 0, "run_s": 0.0, "steps": 0.0, "partial": 0}
+        )
         row["runs"] += 1
-        row["run_s"] += wall
-        row["steps"] += float(summary.get("steps_per_s") or 0.0) * wall
+        row["run_s"] += took.seconds
+        row["steps"] += took.steps
+        row["partial"] += bool(summary) and not took.complete
         split = row.setdefault("split_s", {})
         for key, value in (summary.get("timings_s") or {}).items():
             split[key] = split.get(key, 0.0) + float(value)
@@ -911,12 +923,19 @@ def _time_section(by_part: list[dict], jobs: int) -> list[str]:
                 largest_text,
             ]
         )
+    partial = sum(r.get("partial", 0) for r in by_part)
+    sittings = (
+        f"{partial} of the runs were resumed from checkpoints written before runs carried "
+        "their time across sittings and count only their steps since (the column steps)"
+        if partial
+        else "a run resumed in several sittings counts all of them"
+    )
     return [
         "## Computing time",
         "",
         f"Run time per part of this page ({total:.0f} s summed over the runs, ≈ "
         f"{total / max(jobs, 1) / 60:.0f} min on {jobs} parallel jobs if they were perfectly "
-        "balanced; each resumed run counts its last sitting only), the steps per second over "
+        f"balanced; {sittings}), the steps per second over "
         "the part and the largest part of the step (`timings_s` of the runs' summaries):",
         "",
         _md_table(
@@ -1130,7 +1149,7 @@ def build_report(
 
     # 5. the document -------------------------------------------------------------------------------
     wall = time.perf_counter() - t_start
-    run_wall = sum(v["wall_time_s"] for v in kstats.values())
+    run_wall = sum(v["run_time_s"] for v in kstats.values())
     makespan = run_makespan(runs, since=t_files)
     makespan["main"] = run_makespan(main_runs)
     time_by_part = run_time_by_part(runs)
