@@ -44,7 +44,7 @@ from porenet.io import (
     write_text_atomic,
 )
 from porenet.params import SimulationConfig, check_resources, config_to_toml, load_config
-from porenet.simulation import SERIES, Simulation
+from porenet.simulation import SERIES, TIMING_KEYS, Simulation
 from porenet.snapshots import (
     drop_after,
     is_snapshot_step,
@@ -364,6 +364,20 @@ def write_checkpoint(sim: Simulation, out: Path) -> None:
         write_npz_atomic(out / CHECKPOINT, **arrays)
 
 
+def restart_run_time(out: str | Path) -> None:
+    """Count the run time of the run in ``out`` from its checkpoint's step on (run time 0, the
+    split cleared): for a copy of another run's folder, whose steps so far were computed, and
+    timed, for that run. Physics unchanged: a resume is still bit-identical."""
+    out = Path(out)
+    arrays = read_npz(out / CHECKPOINT)
+    arrays["run_time_s"] = np.array(0.0)
+    arrays["run_time_from_step"] = np.array(int(arrays["step"]))
+    arrays["timings_s"] = np.zeros(len(TIMING_KEYS))
+    arrays["sittings"] = np.array(0)
+    with deferred_signals():
+        write_npz_atomic(out / CHECKPOINT, **arrays)
+
+
 def write_snapshot_of(sim: Simulation, out: Path) -> None:
     """The snapshot of the current step (:mod:`porenet.snapshots`), Ctrl-C held back."""
     st = sim.state
@@ -640,6 +654,7 @@ def deferred_signals() -> Iterator[list[int]]:
 def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
     t0 = time.perf_counter()
     start_step, earlier = sim.state.step, sim.run_time_s  # the checkpoint's run time
+    sim.sittings += 1
     status = "step cap"
     # the whole stop, final files included, inside stop_requests: a signal between the run
     # and the held-back writing of the final files does not kill the process
@@ -757,6 +772,7 @@ def finish(
         "steps_per_s": steps_this_session / wall_time if wall_time > 0 else None,
         "run_time_s": run_time,
         "run_time_from_step": sim.run_time_from_step,
+        "sittings": sim.sittings,
         "timings_s": dict(sim.timings),
     }
     write_json_atomic(out / SUMMARY, summary)
@@ -766,8 +782,9 @@ def finish(
 @dataclass(frozen=True)
 class RunTime:
     """A finished run's computing time (s) over ``steps`` of its steps, sittings summed;
-    ``complete``: those are all its steps (else the run was resumed from a checkpoint written
-    before runs carried their time, and only the steps since are counted)."""
+    ``complete``: those are all its steps (else only the later ones: the run continues a copy
+    of another run's folder, see :func:`restart_run_time`, or it was resumed from a checkpoint
+    written before runs carried their time)."""
 
     seconds: float
     steps: float

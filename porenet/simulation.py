@@ -117,6 +117,9 @@ class Simulation:
         #: written before runs carried their time starts the count at its step)
         self.run_time_s = 0.0
         self.run_time_from_step = self.state.step
+        #: sittings (runner invocations) that computed those steps; 1 for an older checkpoint,
+        #: whose sittings are unknown (at least the one that wrote it)
+        self.sittings = 0 if self.state.step == 0 else 1
 
     def reset_solver(self) -> None:
         """Start the pressure solver afresh (its lagged factorisation and warm start)."""
@@ -278,6 +281,7 @@ class Simulation:
             "run_time_s": np.array(self.run_time_s),
             "run_time_from_step": np.array(self.run_time_from_step),
             "timings_s": np.array([self.timings[k] for k in TIMING_KEYS]),
+            "sittings": np.array(self.sittings),
         }
         for f in dataclasses.fields(tri):
             arrays["tri_" + f.name] = np.asarray(getattr(tri, f.name))
@@ -319,6 +323,7 @@ class Simulation:
         try:
             run_time, start = float(arrays["run_time_s"]), int(arrays["run_time_from_step"])
             timings = np.asarray(arrays["timings_s"], dtype=float)
+            sittings = int(arrays["sittings"])
         except KeyError as exc:
             raise InputError(f"checkpoint is missing the array {exc.args[0]!r}") from None
         if timings.shape != (len(TIMING_KEYS),) or not 0 <= start <= self.state.step:
@@ -327,7 +332,7 @@ class Simulation:
                 f"({len(TIMING_KEYS)},)), run_time_from_step = {start} (allowed 0 to the "
                 f"checkpoint's step {self.state.step})"
             )
-        self.run_time_s, self.run_time_from_step = run_time, start
+        self.run_time_s, self.run_time_from_step, self.sittings = run_time, start, sittings
         self.timings = dict(zip(TIMING_KEYS, timings.tolist(), strict=True))
 
 

@@ -226,8 +226,12 @@ def test_extended_runs_equal_runs_started_with_the_longer_cap(tmp_path):
     a = read_npz(tmp_path / "ext" / "state_final.npz")["positions"]
     b = read_npz(tmp_path / "long" / "state_final.npz")["positions"]
     assert np.array_equal(a, b)
-    assert json.loads((tmp_path / "ext" / "summary.json").read_text())["steps"] == 14
-    assert not list(tmp_path.glob("*.partial"))
+    extended = json.loads((tmp_path / "ext" / "summary.json").read_text())
+    assert extended["steps"] == 14 and not list(tmp_path.glob("*.partial"))
+    # its run time is the extension's, from the copied checkpoint (step 8): the source's
+    # steps were timed for the source
+    assert extended["run_time_from_step"] == 8
+    assert extended["run_time_s"] == extended["wall_time_s"] and extended["sittings"] == 1
     # the copy's config.toml keeps the source's start time (the report's run times read it)
     start = (tmp_path / "short" / "config.toml").stat().st_mtime_ns
     assert (tmp_path / "ext" / "config.toml").stat().st_mtime_ns == start
@@ -449,7 +453,7 @@ def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(
     assert cap["steps"] == 800 and cap["run_s"] == 36.0 and cap["partial"] == 2
     assert slide["share"] == 60.0 / 136.0
     text = "\n".join(_time_section(parts, 2))
-    assert "2 of the runs were resumed from checkpoints written before runs carried" in text
+    assert "; 2 of the runs count only their later steps (the column steps)" in text
     assert "counts all of them" in "\n".join(_time_section([main], 2))
     assert run_time_by_part(tmp_path / "nothing") == []
     # a damaged summary is a run of unknown time (as run_makespan counts it), not an error
@@ -559,23 +563,31 @@ def test_a_mixed_sweep_checks_the_memory_of_its_largest_run(tmp_path, monkeypatc
 
 
 def test_the_page_states_the_presets_wall_time_target():
-    """The first paragraph compares the runs' computing time with the preset's target, and
-    says when the runs come from several commits (sittings) rather than one measurement."""
+    """The first paragraph compares the time the runs took with the preset's target: the
+    invocation's wall time when it computed every run in one sitting, else the runs' busy time
+    with the reason it is a sum over sittings (several commits, or reused or resumed runs)."""
     from verification.report import PRESETS, _wall_target_sentence
 
     paper, tiny = PRESETS["paper"], PRESETS["tiny"]
     assert paper.wall_target_min == 30.0 and tiny.wall_target_min is None
-    one = {"makespan_s": 1510.0}  # one sitting: the first start to the last end ≈ busy time
-    assert _wall_target_sentence(tiny, {"busy_s": 1e6, "makespan_s": 1e6}, 2, 1) == ""
-    met = _wall_target_sentence(paper, {"busy_s": 1500.0} | one, 2, 1)
-    assert met == " The target for this preset is at most 30 min with 2 jobs: met."
-    missed = _wall_target_sentence(paper, {"busy_s": 5400.0, "makespan_s": 5400.0}, 2, 2)
+    assert _wall_target_sentence(tiny, {"busy_s": 1e6, "runs": 3}, 2, 1, 1e6) == ""
+    # this invocation computed all 73 runs, none resumed: its own wall time is the measurement
+    fresh = {"busy_s": 1500.0, "runs": 73, "computed": 73, "resumed": 0}
+    met = _wall_target_sentence(paper, fresh, 2, 1, 1700.0)
+    assert met.startswith(" The target for this preset is at most 30 min with 2 jobs: met (28.3")
+    assert "measured in one sitting" in met
+    over = _wall_target_sentence(paper, fresh, 2, 1, 5400.0)
+    assert "not met: 3.0 times as long (90.0 min), measured in one sitting" in over
+    near = _wall_target_sentence(paper, fresh | {"busy_s": 1800.0}, 2, 1, 1890.0)
+    assert near.startswith(" The target") and "just above it (31.5 min)" in near
+    # runs of two commits: the busy time, a sum over sittings
+    missed = _wall_target_sentence(paper, fresh | {"busy_s": 5400.0}, 2, 2, 100.0)
     assert "not met: 3.0 times as long" in missed and "2 commits, in several sittings" in missed
-    near = _wall_target_sentence(paper, {"busy_s": 1890.0, "makespan_s": 1900.0}, 2, 1)
-    assert near.endswith("just above it (31.5 min).")
-    # one commit, but runs resumed hours later: not one measurement either
-    resumed = _wall_target_sentence(paper, {"busy_s": 5400.0, "makespan_s": 13000.0}, 2, 1)
-    assert "computed in several sittings, some resumed in a later one" in resumed
+    # one commit, but the runs were reused, or some resumed: not one measurement either
+    for other in ({"computed": 0}, {"resumed": 4}):
+        text = _wall_target_sentence(paper, fresh | other, 2, 1, 60.0)
+        assert "one sitting" not in text and "computed in several sittings" in text, other
+    assert "several sittings" in _wall_target_sentence(paper, {"busy_s": 60.0, "runs": 3}, 2, 1)
 
 
 def test_a_sensitivity_rows_settling_in_words():

@@ -235,13 +235,13 @@ def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
     out = tmp_path / "r"
     first = start_run(small_config(), out, progress=SlowThenCtrlC())
     assert first["steps"] == 33 and first["run_time_s"] == first["wall_time_s"]
-    assert first["run_time_from_step"] == 0
+    assert first["run_time_from_step"] == 0 and first["sittings"] == 1
     at_20 = read_npz(out / "checkpoint.npz")
     assert int(at_20["step"]) == 20 and int(at_20["run_time_from_step"]) == 0
     assert 20 * pause <= float(at_20["run_time_s"]) < first["wall_time_s"]
 
     second = resume_run(out, progress=None)  # steps 20 to 60 again, without pauses
-    assert second["steps"] == 60 and second["run_time_from_step"] == 0
+    assert second["steps"] == 60 and second["run_time_from_step"] == 0 and second["sittings"] == 2
     assert second["run_time_s"] == pytest.approx(float(at_20["run_time_s"]) + second["wall_time_s"])
     assert second["run_time_s"] < first["wall_time_s"] + second["wall_time_s"]  # 20–33 once
     from porenet.simulation import TIMING_KEYS
@@ -254,11 +254,12 @@ def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
     # a checkpoint of older code (no run time): only the steps since it are counted
     arrays = read_npz(out / "checkpoint.npz")
     assert int(arrays["step"]) == 60
-    for key in ("run_time_s", "run_time_from_step", "timings_s"):
+    for key in ("run_time_s", "run_time_from_step", "timings_s", "sittings"):
         del arrays[key]
     write_npz_atomic(out / "checkpoint.npz", **arrays)
     third = resume_run(out, progress=None, max_steps=80)
     assert third["run_time_from_step"] == 60 and third["run_time_s"] == third["wall_time_s"]
+    assert third["sittings"] == 2  # (at least) the one that wrote the checkpoint, and this one
     took = run_time_of(third)
     assert not took.complete and took.steps == 20
 

@@ -53,6 +53,7 @@ from porenet.runner import (
     FINAL,
     SUMMARY,
     _curve_path,
+    restart_run_time,
     rewrite_config,
     run_time_of,
 )
@@ -665,6 +666,7 @@ def extend_runs(sources: list[Path], targets: list[Path], max_steps: int, jobs: 
             ignore = shutil.ignore_patterns(".porenet.lock", SUMMARY, FINAL)
             shutil.copytree(src, partial, ignore=ignore)
             rewrite_config(partial, cfg)
+            restart_run_time(partial)  # the copied steps are the source's run time
             partial.rename(dst)
         # a target that holds another extension (another cap) is refused, naming the key
         tasks.append(SweepTask(cfg.network.porosity, cfg.network.seed, dst, cfg))
@@ -703,16 +705,18 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
     ``summary.json`` (written when it ends), file times; it includes any pause between
     sittings. ``busy_s``: the length of the union of the runs' computing intervals
     [end − wall_time_s, end] (``wall_time_s`` of a resumed run covers its last sitting only),
-    i.e. the wall time during which at least one run was computing; ``run_s``: their sum.
+    i.e. the wall time during which at least one run was computing; ``run_s``: their sum;
+    ``resumed``: the runs computed in more than one sitting (or whose sittings are unknown).
     With ``since`` (a file time, the start of this invocation): ``computed``, the number of runs
     that ended after it (computed or finished by this invocation; the others were reused)."""
     starts = [f.stat().st_mtime for f in runs.rglob("config.toml")]
-    intervals = []
+    intervals, resumed = [], 0
     for f in runs.rglob("summary.json"):
         end = f.stat().st_mtime
         summary = read_json(f)
-        wall = summary.get("wall_time_s") if isinstance(summary, dict) else None
-        intervals.append((end - float(wall or 0.0), end))
+        summary = summary if isinstance(summary, dict) else {}
+        intervals.append((end - float(summary.get("wall_time_s") or 0.0), end))
+        resumed += summary.get("sittings") != 1  # (unknown in summaries of older code)
     computed = {} if since is None else {"computed": sum(e >= since for _, e in intervals)}
     if not starts or not intervals:
         return {"runs": 0, "makespan_s": 0.0, "busy_s": 0.0, "run_s": 0.0, **computed}
@@ -721,6 +725,7 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
         "makespan_s": max(e for _, e in intervals) - min(starts),
         "busy_s": union_length(intervals),
         "run_s": sum(e - b for b, e in intervals),
+        "resumed": resumed,
         **computed,
     }
 
@@ -829,32 +834,46 @@ def _project_steady_sentence(sens_by_phi: dict) -> str:
     return f" ({', '.join(parts)} became steady, at the steps the table gives)" if parts else ""
 
 
-def _wall_target_sentence(preset: Preset, makespan: dict, jobs: int, commits: int) -> str:
-    """The preset's wall-time target against the computing time of its runs ('' without a
-    target). Runs made by several commits come from several sittings: their busy time is
-    then a sum over sittings, not one measurement."""
+def _wall_target_sentence(
+    preset: Preset, makespan: dict, jobs: int, commits: int, wall: float | None = None
+) -> str:
+    """The preset's wall-time target against the time its runs took ('' without a target).
+
+    One measurement when this invocation computed every run, each in one sitting, by one
+    commit: then ``wall`` (the invocation's, analysis included) is compared with the target.
+    Otherwise the runs' busy time, a sum over sittings, is (the caveat says why)."""
     if preset.wall_target_min is None:
         return ""
-    busy, target = makespan["busy_s"] / 60.0, preset.wall_target_min
-    ratio = busy / target
+    target = preset.wall_target_min
+    one_sitting = (
+        wall is not None
+        and commits == 1
+        and makespan.get("computed") == makespan["runs"]
+        and makespan.get("resumed", 1) == 0
+    )
+    took = (wall if one_sitting else makespan["busy_s"]) / 60.0
+    ratio = took / target
     if ratio <= 1.0:
-        verdict = "met"
+        verdict = f"met ({took:.1f} min)" if one_sitting else "met"
     elif ratio < 1.1:
-        verdict = f"just above it ({busy:.1f} min)"
+        verdict = f"just above it ({took:.1f} min)"
     else:
-        verdict = f"not met: {ratio:.1f} times as long"
-    if commits > 1:
+        verdict = f"not met: {ratio:.1f} times as long ({took:.1f} min)"
+    if one_sitting:
+        sittings = (
+            ", measured in one sitting: this invocation computed every run and took that "
+            "wall time, analysis included"
+        )
+    elif commits > 1:
         sittings = (
             f" (the runs were made by {commits} commits, in several sittings, so that time is "
             "a sum over them, not one measurement)"
         )
-    elif makespan["makespan_s"] > 1.1 * makespan["busy_s"]:  # pauses: runs resumed later
-        sittings = (
-            " (the runs were computed in several sittings, some resumed in a later one, so "
-            "that time is a sum over them, not one measurement)"
-        )
     else:
-        sittings = ""
+        sittings = (
+            " (the runs were computed in several sittings, by earlier invocations or resumed "
+            "in a later one, so that time is a sum over them, not one measurement)"
+        )
     return (
         f" The target for this preset is at most {target:g} min with {jobs} jobs: {verdict}"
         f"{sittings}."
@@ -868,7 +887,8 @@ def run_time_by_part(runs: Path) -> list[dict]:
     Each row: ``runs``; ``run_s`` (the runs' run times summed, sittings included:
     :func:`porenet.runner.run_time_of`) and its ``share`` of all parts; ``steps`` those times
     cover and ``steps_per_s`` over the part; ``partial``, the runs whose time covers only
-    part of their steps (resumed from a checkpoint written before runs carried their time);
+    their later steps (see :class:`porenet.runner.RunTime`: copies extended by
+    :func:`extend_runs`, runs resumed from checkpoints written before runs carried their time);
     ``split_s``, the parts of the step (``timings_s``) summed over the runs, and ``largest``,
     the name of the largest of them."""
     parts: dict[str, dict] = {}
@@ -924,12 +944,13 @@ def _time_section(by_part: list[dict], jobs: int) -> list[str]:
             ]
         )
     partial = sum(r.get("partial", 0) for r in by_part)
-    sittings = (
-        f"{partial} of the runs were resumed from checkpoints written before runs carried "
-        "their time across sittings and count only their steps since (the column steps)"
-        if partial
-        else "a run resumed in several sittings counts all of them"
-    )
+    sittings = "a run computed in several sittings counts all of them"
+    if partial:
+        sittings += (
+            f"; {partial} of the runs count only their later steps (the column steps): "
+            "copies of other runs extended to a longer cap count the extension, runs resumed "
+            "from checkpoints written before runs carried their time count the steps since"
+        )
     return [
         "## Computing time",
         "",
@@ -1294,7 +1315,7 @@ def _markdown(r: ReportData) -> str:
         "at the commits listed in the provenance section, and analysed by the code at the "
         "commit given there; the paper's values are quoted from its text (or derived from "
         "its fit's a and b, where the page says so)."
-        + _wall_target_sentence(preset, r.makespan, r.jobs, len(r.run_commits)),
+        + _wall_target_sentence(preset, r.makespan, r.jobs, len(r.run_commits), wall),
         "",
     ]
     if curve.provisional:
