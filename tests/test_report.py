@@ -590,6 +590,12 @@ def test_the_page_states_the_presets_wall_time_target():
     assert "several sittings" in _wall_target_sentence(paper, {"busy_s": 60.0, "runs": 3}, 2, 1)
 
 
+def test_durations_read_in_minutes_below_an_hour():
+    from verification.report import _duration
+
+    assert _duration(95.0) == "1.6 min" and _duration(5400.0) == "1.5 h"
+
+
 def test_a_sensitivity_rows_settling_in_words():
     from verification.report import _settled
 

@@ -834,6 +834,11 @@ def _project_steady_sentence(sens_by_phi: dict) -> str:
     return f" ({', '.join(parts)} became steady, at the steps the table gives)" if parts else ""
 
 
+def _duration(seconds: float) -> str:
+    """A wall time in minutes below an hour, else in hours."""
+    return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.1f} h"
+
+
 def _wall_target_sentence(
     preset: Preset, makespan: dict, jobs: int, commits: int, wall: float | None = None
 ) -> str:
@@ -1307,7 +1312,7 @@ def _markdown(r: ReportData) -> str:
         f"at least {r.makespan['busy_s'] / 60:.1f} min wall time on this "
         f"machine with {r.jobs} parallel jobs (the time during which at least one run was "
         "computing, counting each run's last sitting only; "
-        f"{r.makespan['makespan_s'] / 3600:.1f} h from the first start to the last "
+        f"{_duration(r.makespan['makespan_s'])} from the first start to the last "
         "finish, pauses between sittings included); the "
         f"main runs took {r.makespan['main']['busy_s'] / 60:.1f} min of that wall time "
         f"({run_wall:.0f} s of run time summed over runs)"
