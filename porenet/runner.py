@@ -374,6 +374,7 @@ def restart_run_time(out: str | Path) -> None:
     arrays["run_time_from_step"] = np.array(int(arrays["step"]))
     arrays["timings_s"] = np.zeros(len(TIMING_KEYS))
     arrays["sittings"] = np.array(0)
+    arrays["run_time_origin"] = np.array("copy")
     with deferred_signals():
         write_npz_atomic(out / CHECKPOINT, **arrays)
 
@@ -722,6 +723,7 @@ def finish(
     from porenet.analysis import relative_drift, touching_pairs
 
     st = sim.state
+    timings = dict(sim.timings)  # the steps' split, without the final solve below
     if status == "layer torn":
         flow = sim.flow  # the last configuration that still had a pore network
     else:
@@ -772,8 +774,9 @@ def finish(
         "steps_per_s": steps_this_session / wall_time if wall_time > 0 else None,
         "run_time_s": run_time,
         "run_time_from_step": sim.run_time_from_step,
+        "run_time_origin": sim.run_time_origin,
         "sittings": sim.sittings,
-        "timings_s": dict(sim.timings),
+        "timings_s": timings,
     }
     write_json_atomic(out / SUMMARY, summary)
     return summary
@@ -781,14 +784,16 @@ def finish(
 
 @dataclass(frozen=True)
 class RunTime:
-    """A finished run's computing time (s) over ``steps`` of its steps, sittings summed;
-    ``complete``: those are all its steps (else only the later ones: the run continues a copy
-    of another run's folder, see :func:`restart_run_time`, or it was resumed from a checkpoint
-    written before runs carried their time)."""
+    """A finished run's computing time (s) over ``steps`` of its steps, each kept step counted
+    once over all its sittings; ``complete``: those are all its steps; else ``origin`` says
+    why the count starts later (``copy``: a copy of another run's folder, continued, see
+    :func:`restart_run_time`; ``older checkpoint``: resumed from a checkpoint written before
+    runs carried their time, or a summary of that older code, which timed its last sitting)."""
 
     seconds: float
     steps: float
     complete: bool
+    origin: str = "start"
 
 
 def run_time_of(summary: dict) -> RunTime:
@@ -799,10 +804,12 @@ def run_time_of(summary: dict) -> RunTime:
     steps = int(summary.get("steps") or 0)
     if summary.get("run_time_s") is not None:
         start = int(summary.get("run_time_from_step") or 0)
-        return RunTime(float(summary["run_time_s"]), steps - start, start == 0)
+        origin = summary.get("run_time_origin") or ("start" if start == 0 else "copy")
+        return RunTime(float(summary["run_time_s"]), steps - start, start == 0, origin)
     wall = float(summary.get("wall_time_s") or 0.0)
     made = float(summary.get("steps_per_s") or 0.0) * wall
-    return RunTime(wall, made, round(made) >= steps > 0)
+    complete = round(made) >= steps > 0
+    return RunTime(wall, made, complete, "start" if complete else "older checkpoint")
 
 
 def _finite_or_none(value: float) -> float | None:

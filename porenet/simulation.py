@@ -45,6 +45,9 @@ from porenet.triangulation import REPAIR_FALLBACK, PeriodicTriangulation, repair
 #: the parts of a step that ``Simulation.timings`` splits the wall time into
 TIMING_KEYS = ("triangulation", "throats", "pressure", "drag", "contacts", "bookkeeping")
 
+#: where a run's ``run_time_s`` starts counting (``Simulation.run_time_origin``)
+RUN_TIME_ORIGINS = ("start", "copy", "older checkpoint")
+
 #: names of the per-step time series, in the order of ``timeseries.csv``
 SERIES = ("step", "time", "dt", "kappa_over_kappa0", "mean_speed", "contacts", "measure", "flips")
 
@@ -113,12 +116,15 @@ class Simulation:
         #: ``run_time_from_step`` (carried across sittings by the checkpoint)
         self.timings = dict.fromkeys(TIMING_KEYS, 0.0)
         #: wall time (s) of :meth:`run` over those steps, sittings summed: what one sitting
-        #: from ``run_time_from_step`` would have taken (0 for a run started here; a checkpoint
-        #: written before runs carried their time starts the count at its step)
+        #: from ``run_time_from_step`` would have taken
         self.run_time_s = 0.0
         self.run_time_from_step = self.state.step
-        #: sittings (runner invocations) that computed those steps; 1 for an older checkpoint,
-        #: whose sittings are unknown (at least the one that wrote it)
+        #: where the count starts (:data:`RUN_TIME_ORIGINS`): the run's ``start``; a
+        #: ``copy`` of another run's folder (``porenet.runner.restart_run_time``); an
+        #: ``older checkpoint``, written before runs carried their time
+        self.run_time_origin = "start" if self.state.step == 0 else "older checkpoint"
+        #: sittings (runner invocations) that computed those steps: 0 before the first; for an
+        #: older checkpoint at a step > 0 unknown, so 1 (at least the one that wrote it)
         self.sittings = 0 if self.state.step == 0 else 1
 
     def reset_solver(self) -> None:
@@ -282,6 +288,7 @@ class Simulation:
             "run_time_from_step": np.array(self.run_time_from_step),
             "timings_s": np.array([self.timings[k] for k in TIMING_KEYS]),
             "sittings": np.array(self.sittings),
+            "run_time_origin": np.array(self.run_time_origin),
         }
         for f in dataclasses.fields(tri):
             arrays["tri_" + f.name] = np.asarray(getattr(tri, f.name))
@@ -324,15 +331,27 @@ class Simulation:
             run_time, start = float(arrays["run_time_s"]), int(arrays["run_time_from_step"])
             timings = np.asarray(arrays["timings_s"], dtype=float)
             sittings = int(arrays["sittings"])
+            # (absent from the checkpoints of the first code that carried the run time)
+            origin = str(arrays.get("run_time_origin", "start" if start == 0 else "copy"))
         except KeyError as exc:
             raise InputError(f"checkpoint is missing the array {exc.args[0]!r}") from None
-        if timings.shape != (len(TIMING_KEYS),) or not 0 <= start <= self.state.step:
-            raise InputError(
-                f"checkpoint's run time is damaged: timings_s has shape {timings.shape} (allowed "
-                f"({len(TIMING_KEYS)},)), run_time_from_step = {start} (allowed 0 to the "
-                f"checkpoint's step {self.state.step})"
+        except (TypeError, ValueError):
+            raise InputError("checkpoint's run time is damaged (not numbers)") from None
+        bad = [
+            f"{name} = {value} (allowed {allowed})"
+            for name, value, allowed, ok in (
+                ("run_time_s", run_time, "≥ 0", np.isfinite(run_time) and run_time >= 0),
+                ("run_time_from_step", start, f"0 to {self.state.step}", 0 <= start <= self.state.step),
+                ("sittings", sittings, "≥ 0", sittings >= 0),
+                ("run_time_origin", origin, " or ".join(RUN_TIME_ORIGINS), origin in RUN_TIME_ORIGINS),
+                ("timings_s shape", timings.shape, f"({len(TIMING_KEYS)},)", timings.shape == (len(TIMING_KEYS),)),
             )
+            if not ok
+        ]  # fmt: skip
+        if bad:
+            raise InputError("checkpoint's run time is damaged: " + ", ".join(bad))
         self.run_time_s, self.run_time_from_step, self.sittings = run_time, start, sittings
+        self.run_time_origin = origin
         self.timings = dict(zip(TIMING_KEYS, timings.tolist(), strict=True))
 
 

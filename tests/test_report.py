@@ -453,8 +453,14 @@ def test_run_time_by_part_groups_the_summaries_by_main_run_and_sensitivity_case(
     assert cap["steps"] == 800 and cap["run_s"] == 36.0 and cap["partial"] == 2
     assert slide["share"] == 60.0 / 136.0
     text = "\n".join(_time_section(parts, 2))
-    assert "; 2 of the runs count only their later steps (the column steps)" in text
-    assert "counts all of them" in "\n".join(_time_section([main], 2))
+    assert cap["partial_origins"] == {"older checkpoint": 1, "copy": 1}
+    assert (
+        "; runs that count only their later steps (the column steps): 1 extended from a copy"
+        in text
+    )
+    assert "1 resumed from a checkpoint of older code" in text
+    alone = "\n".join(_time_section([main], 2))
+    assert "counts each step it kept once)" in alone and "later steps" not in alone
     assert run_time_by_part(tmp_path / "nothing") == []
     # a damaged summary is a run of unknown time (as run_makespan counts it), not an error
     damaged = tmp_path / "sensitivity" / "contact_rule_slide" / "phi_0.800" / "seed_0001"
@@ -691,3 +697,18 @@ def test_sensitivity_cases_are_discussed_against_the_same_seeds():
     assert "the main peak moves by more than 10° at φ = 0.71" in dt
     capped = {0.71: [rows[0.71][0], ["dt_halved", "90°", 10.3, 1600, "1/2 (steps 40000, 40000)"]]}
     assert "no verdict on the paper's invariance" in _time_step_discussion(kstats, capped, 2)
+
+
+def test_an_interrupted_report_exits_130_with_one_line(monkeypatch, capsys):
+    """Ctrl-C or SIGTERM during the runs: no traceback, exit 130, and how to go on."""
+    import verification.report
+    from verification.__main__ import main
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(verification.report, "build_report", stopped)
+    assert main(["report", "--preset", "tiny"]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("report: interrupted;") and "Traceback" not in err
+    assert "the same command resumes" in err

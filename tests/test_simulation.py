@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -262,6 +263,61 @@ def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
     assert third["sittings"] == 2  # (at least) the one that wrote the checkpoint, and this one
     took = run_time_of(third)
     assert not took.complete and took.steps == 20
+
+
+def test_run_time_of_copies_steady_resumes_and_damaged_checkpoints(tmp_path):
+    from porenet.errors import InputError
+    from porenet.io import read_npz, write_npz_atomic
+    from porenet.runner import restart_run_time, run_time_of
+
+    out = tmp_path / "r"
+    start_run(small_config(**{"run.max_steps": 40}), out, progress=None)
+    # a copy of a folder written by older code (no run-time arrays) is counted from the copy
+    arrays = read_npz(out / "checkpoint.npz")
+    for key in ("run_time_s", "run_time_from_step", "timings_s", "sittings", "run_time_origin"):
+        del arrays[key]
+    write_npz_atomic(out / "checkpoint.npz", **arrays)
+    restart_run_time(out)
+    copy = resume_run(out, progress=None, max_steps=60)
+    assert (copy["run_time_from_step"], copy["sittings"], copy["run_time_origin"]) == (
+        40,
+        1,
+        "copy",
+    )
+    took = run_time_of(copy)
+    assert took.steps == 20 and not took.complete and took.origin == "copy"
+    assert "run time: " in porenet_show_text(out) and "over the last 20 steps" in porenet_show_text(
+        out
+    )
+    # a run capped at its checkpoint, resumed: nothing computed, one more sitting, the
+    # checkpoint's run time (to its last step; the first sitting's final writing is not a step)
+    at_60 = float(read_npz(out / "checkpoint.npz")["run_time_s"])
+    assert 0.0 < at_60 <= copy["run_time_s"]
+    again = resume_run(out, progress=None)
+    assert again["steps"] == 60 and again["sittings"] == 2
+    assert again["run_time_s"] == pytest.approx(at_60 + again["wall_time_s"])
+    # damaged run-time arrays: a one-line InputError naming the value and the allowed range
+    good = read_npz(out / "checkpoint.npz")
+    for key, value, needle in (
+        ("run_time_s", np.array(-1.0), "run_time_s = -1.0 (allowed ≥ 0)"),
+        ("run_time_from_step", np.array(99), "run_time_from_step = 99 (allowed 0 to 60)"),
+        ("run_time_origin", np.array("later"), "run_time_origin = later (allowed start or"),
+        ("timings_s", np.zeros(2), "timings_s shape = (2,)"),
+        ("run_time_s", np.array("x"), "damaged (not numbers)"),
+    ):
+        write_npz_atomic(out / "checkpoint.npz", **(good | {key: value}))
+        with pytest.raises(InputError, match=re.escape(needle)):
+            resume_run(out, progress=None, max_steps=80)
+
+
+def porenet_show_text(out) -> str:
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert porenet_main(["show", str(out)]) == 0
+    return buf.getvalue()
 
 
 def test_run_time_of_an_older_summary_is_its_last_sitting():

@@ -49,6 +49,13 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the runs stopped at a checkpoint
+        print(
+            f"{args.what}: interrupted; the runs stopped cleanly and the same command resumes "
+            "them (finished runs are reused)",
+            file=sys.stderr,
+        )
+        return 130
     return 0
 
 

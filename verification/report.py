@@ -892,8 +892,9 @@ def run_time_by_part(runs: Path) -> list[dict]:
     Each row: ``runs``; ``run_s`` (the runs' run times summed, sittings included:
     :func:`porenet.runner.run_time_of`) and its ``share`` of all parts; ``steps`` those times
     cover and ``steps_per_s`` over the part; ``partial``, the runs whose time covers only
-    their later steps (see :class:`porenet.runner.RunTime`: copies extended by
-    :func:`extend_runs`, runs resumed from checkpoints written before runs carried their time);
+    their later steps, and ``partial_origins``, their count per reason
+    (:class:`porenet.runner.RunTime`: ``copy`` for the copies :func:`extend_runs` continued,
+    ``older checkpoint`` for runs resumed from checkpoints of older code);
     ``split_s``, the parts of the step (``timings_s``) summed over the runs, and ``largest``,
     the name of the largest of them."""
     parts: dict[str, dict] = {}
@@ -910,7 +911,10 @@ def run_time_by_part(runs: Path) -> list[dict]:
         row["runs"] += 1
         row["run_s"] += took.seconds
         row["steps"] += took.steps
-        row["partial"] += bool(summary) and not took.complete
+        if summary and not took.complete:
+            row["partial"] += 1
+            origins = row.setdefault("partial_origins", {})
+            origins[took.origin] = origins.get(took.origin, 0) + 1
         split = row.setdefault("split_s", {})
         for key, value in (summary.get("timings_s") or {}).items():
             split[key] = split.get(key, 0.0) + float(value)
@@ -948,13 +952,19 @@ def _time_section(by_part: list[dict], jobs: int) -> list[str]:
                 largest_text,
             ]
         )
-    partial = sum(r.get("partial", 0) for r in by_part)
-    sittings = "a run computed in several sittings counts all of them"
-    if partial:
-        sittings += (
-            f"; {partial} of the runs count only their later steps (the column steps): "
-            "copies of other runs extended to a longer cap count the extension, runs resumed "
-            "from checkpoints written before runs carried their time count the steps since"
+    origins: dict[str, int] = {}
+    for r in by_part:
+        for origin, n in r.get("partial_origins", {}).items():
+            origins[origin] = origins.get(origin, 0) + n
+    reasons = {
+        "copy": "extended from a copy of another run (counting the extension)",
+        "older checkpoint": "resumed from a checkpoint of older code, or timed by it "
+        "(counting the steps since)",
+    }
+    sittings = "a run computed in several sittings counts each step it kept once"
+    if origins:
+        sittings += "; runs that count only their later steps (the column steps): " + ", ".join(
+            f"{n} {reasons.get(origin, origin)}" for origin, n in sorted(origins.items())
         )
     return [
         "## Computing time",
