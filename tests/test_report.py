@@ -583,12 +583,13 @@ def test_the_page_states_the_presets_wall_time_target():
     assert met.startswith(" The target for this preset is at most 30 min with 2 jobs: met (28.3")
     assert "measured in one sitting" in met
     over = _wall_target_sentence(paper, fresh, 2, 1, 5400.0)
-    assert "not met: 3.0 times as long (90.0 min), measured in one sitting" in over
+    assert "not met: 3.0 times as long (90.0 min, measured in one sitting" in over
     near = _wall_target_sentence(paper, fresh | {"busy_s": 1800.0}, 2, 1, 1890.0)
-    assert near.startswith(" The target") and "just above it (31.5 min)" in near
+    assert near.startswith(" The target") and "just above it (31.5 min, measured" in near
     # runs of two commits: the busy time, a sum over sittings
     missed = _wall_target_sentence(paper, fresh | {"busy_s": 5400.0}, 2, 2, 100.0)
-    assert "not met: 3.0 times as long" in missed and "2 commits, in several sittings" in missed
+    assert "not met: 3.0 times as long (90.0 min; the runs were made by 2 commits" in missed
+    assert missed.endswith("not one measurement).")
     # one commit, but the runs were reused, or some resumed: not one measurement either
     for other in ({"computed": 0}, {"resumed": 4}):
         text = _wall_target_sentence(paper, fresh | other, 2, 1, 60.0)

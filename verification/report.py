@@ -859,29 +859,30 @@ def _wall_target_sentence(
     took = (wall if one_sitting else makespan["busy_s"]) / 60.0
     ratio = took / target
     if ratio <= 1.0:
-        verdict = f"met ({took:.1f} min)" if one_sitting else "met"
+        verdict = "met"
     elif ratio < 1.1:
-        verdict = f"just above it ({took:.1f} min)"
+        verdict = "just above it"
     else:
-        verdict = f"not met: {ratio:.1f} times as long ({took:.1f} min)"
+        verdict = f"not met: {ratio:.1f} times as long"
     if one_sitting:
-        sittings = (
-            ", measured in one sitting: this invocation computed every run and took that "
-            "wall time, analysis included"
+        how = (
+            "measured in one sitting: this invocation computed every run and took that wall "
+            "time, analysis included"
         )
     elif commits > 1:
-        sittings = (
-            f" (the runs were made by {commits} commits, in several sittings, so that time is "
-            "a sum over them, not one measurement)"
+        how = (
+            f"the runs were made by {commits} commits, in several sittings, so that time is a "
+            "sum over them, not one measurement"
         )
     else:
-        sittings = (
-            " (the runs were computed in several sittings, by earlier invocations or resumed "
-            "in a later one, so that time is a sum over them, not one measurement)"
+        how = (
+            "the runs were computed in several sittings, by earlier invocations or resumed in "
+            "a later one, so that time is a sum over them, not one measurement"
         )
+    sep = ", " if one_sitting else "; "
     return (
-        f" The target for this preset is at most {target:g} min with {jobs} jobs: {verdict}"
-        f"{sittings}."
+        f" The target for this preset is at most {target:g} min with {jobs} jobs: {verdict} "
+        f"({took:.1f} min{sep}{how})."
     )
 
 
