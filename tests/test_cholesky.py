@@ -90,3 +90,22 @@ def test_factor_rejects_values_of_another_pattern():
     chol = PatternCholesky(m.indptr, m.indices)
     with pytest.raises(InputError, match=f"needs {m.nnz} values"):
         chol.factor(np.ones(m.nnz + 1))
+
+
+def test_the_pattern_cache_reuses_an_identical_pattern_bit_for_bit():
+    from porenet.cholesky import PatternCache
+
+    m = _spd(200, 5)
+    cache = PatternCache()
+    first = cache.get(m.indptr, m.indices)
+    assert cache.get(m.indptr.copy(), m.indices.copy()) is first  # equal arrays, other objects
+    assert (cache.hits, cache.misses) == (1, 1)
+    b = np.random.default_rng(6).normal(size=200)
+    first.factor(m.data * 2.0)  # a reused factor starts from its values, not from the last ones
+    first.factor(m.data)
+    fresh = PatternCholesky(m.indptr, m.indices)
+    fresh.factor(m.data)
+    assert np.array_equal(first.solve(b), fresh.solve(b))
+    other = _spd(200, 7)  # another pattern: analysed anew
+    assert cache.get(other.indptr, other.indices) is not first and cache.misses == 2
+    assert cache.get(m.indptr, m.indices) is not first  # only the last pattern is kept

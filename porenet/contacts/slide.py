@@ -51,7 +51,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from porenet.cholesky import PatternCholesky
+from porenet.cholesky import PatternCache, PatternCholesky
 from porenet.contacts import _projection_kernels as _pk
 from porenet.contacts.geometry import candidate_pairs, overlaps
 from porenet.errors import InputError, require_range
@@ -178,6 +178,8 @@ class NeighbourList:
         self.sweep_orders: dict[str, np.ndarray] = {}
         #: the stop rule's Verlet list (porenet.contacts.stop.stop_fractions)
         self.stop_cache: dict = {}
+        #: the projections' last analysed Gram pattern (results never depend on it)
+        self.patterns = PatternCache()
 
     def route(self, kind: str) -> _Route:
         """The QP solver route of the run's position (``"x"``) or velocity (``"v"``) projections."""
@@ -413,6 +415,7 @@ def resolve_contacts(
                     keys,
                     warm,
                     neighbours.route("x"),
+                    neighbours.patterns,
                 )
                 if round_keys is not None:
                     loaded_keys = round_keys
@@ -521,6 +524,7 @@ class _Rows:
         mob: np.ndarray,
         wg: np.ndarray,
         wsign: np.ndarray,
+        patterns: PatternCache | None = None,
     ) -> None:
         ma = mob[pa].astype(np.float64)
         mb = mob[pb].astype(np.float64)
@@ -535,6 +539,7 @@ class _Rows:
         self.wvals = np.asarray(wsign, dtype=np.float64)
         self._gram: sp.csc_matrix | None = None
         self._cholesky: PatternCholesky | None = None
+        self._patterns = patterns  # the run's analysed patterns (None: analyse afresh)
         self._layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def gram_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -551,11 +556,14 @@ class _Rows:
         interior point matrices M + diag(s/λ)): ordered and analysed once per system."""
         if self._cholesky is None:
             m = self.gram()
-            self._cholesky = PatternCholesky(m.indptr, m.indices)
+            make = PatternCholesky if self._patterns is None else self._patterns.get
+            self._cholesky = make(m.indptr, m.indices)
         return self._cholesky
 
     @classmethod
-    def with_walls(cls, ng, pa, pb, nrm, mob, low: np.ndarray, high: np.ndarray) -> _Rows:
+    def with_walls(
+        cls, ng, pa, pb, nrm, mob, low: np.ndarray, high: np.ndarray, patterns=None
+    ) -> _Rows:
         """The pair rows and the wall rows of the grains ``low`` (bottom wall, σ = +1) and
         ``high`` (top wall, σ = −1), in that order."""
         return cls(
@@ -566,6 +574,7 @@ class _Rows:
             mob,
             np.concatenate((low, high)),
             np.concatenate((np.ones(low.size), -np.ones(high.size))),
+            patterns,
         )
 
     def gram(self) -> sp.csc_matrix:
@@ -1055,6 +1064,7 @@ def _project_linearised(
     keys: tuple[np.ndarray, np.ndarray, int],
     warm: NeighbourList | None,
     route: _Route | None = None,
+    patterns: PatternCache | None = None,
 ) -> np.ndarray | None:
     """One Newton round of the projection on a working set (grain-local arrays; ``st`` updated).
 
@@ -1084,7 +1094,7 @@ def _project_linearised(
     nrm = sep / norm[:, None]
     wl = np.flatnonzero(mob & (q[:, 1] < ylo + _BAND * d))
     wh = np.flatnonzero(mob & (q[:, 1] > yhi - _BAND * d))
-    rows = _Rows.with_walls(ng, li, lj, nrm, mob, wl, wh)
+    rows = _Rows.with_walls(ng, li, lj, nrm, mob, wl, wh, patterns)
     gp = target - dist
     ok = dist >= dist_ok
     gp[ok] = np.minimum(gp[ok], 0.0)
@@ -1209,7 +1219,8 @@ def remove_approach_velocity(
     on_high[high] = True
     wl = np.flatnonzero(on_low[grains] & mob)
     wh = np.flatnonzero(on_high[grains] & mob)
-    rows = _Rows.with_walls(grains.size, li, lj, nm, mob, wl, wh)
+    patterns = neighbours.patterns if neighbours is not None else None
+    rows = _Rows.with_walls(grains.size, li, lj, nm, mob, wl, wh, patterns)
     v0 = free[grains] / speed
     g = np.concatenate(
         (
