@@ -162,7 +162,7 @@ class PatternCache:
     The ordering and the symbolic analysis are functions of the pattern alone, and every
     factorisation starts from the values, so a reused one factorises bit for bit as a new one
     would. Consecutive projections of a jammed layer mostly share their pattern (measured:
-    146 of 149 steps of the paper's φ = 0.80 ``project`` runs), and the analysis is ≈ 10 % of
+    146 of 149 steps of the paper's φ = 0.80 ``project`` runs), and the analysis is ≈ 7 % of
     their contact step. ``hits`` / ``misses`` count the reuses and the analyses."""
 
     def __init__(self) -> None:
