@@ -36,14 +36,6 @@ CASES = (
 )
 
 
-class Afresh(PatternCache):
-    """A cache that never reuses: every pattern ordered and analysed anew."""
-
-    def get(self, indptr, indices):
-        self._last = None
-        return super().get(indptr, indices)
-
-
 def simulation(state_file: str, rule: str, push: str, afresh: bool) -> Simulation:
     data = np.load(HERE / "data" / state_file)
     cfg = SimulationConfig().with_overrides(
@@ -60,7 +52,7 @@ def simulation(state_file: str, rule: str, push: str, afresh: bool) -> Simulatio
     sim = Simulation(cfg, state=state)
     sim.step()  # step 0 resets the neighbour list (and its cache): replace it after
     if afresh:
-        sim.neighbours.patterns = Afresh()
+        sim.neighbours.patterns = PatternCache(reuse=False)
     return sim
 
 
@@ -86,12 +78,12 @@ def run_case(state_file: str, rule: str, push: str, steps: int, chunk: int) -> d
     a, b = sims["reuse"].state, sims["afresh"].state
     cache = sims["reuse"].neighbours.patterns
     # what a reuse saves: one ordering and symbolic analysis of the last pattern (median)
-    analysis_ms = None
-    if cache._last is not None:
+    analysis_ms, last = None, cache.last_pattern
+    if last is not None:
         times = []
         for _ in range(21):
             t0 = time.perf_counter()
-            PatternCholesky(cache._indptr, cache._indices)
+            PatternCholesky(*last)
             times.append(time.perf_counter() - t0)
         analysis_ms = 1e3 * float(np.median(times))
     return {
@@ -102,7 +94,7 @@ def run_case(state_file: str, rule: str, push: str, steps: int, chunk: int) -> d
         "contacts_speed_up": contacts["afresh"] / contacts["reuse"],
         "hits": cache.hits,
         "misses": cache.misses,
-        "rows": None if cache._indptr is None else int(cache._indptr.size - 1),
+        "rows": None if last is None else int(last[0].size - 1),
         "analysis_ms": analysis_ms,
         # the saving the reuses account for, per step (free of the machine's noise)
         "expected_saving_ms_per_step": None

@@ -163,19 +163,28 @@ class PatternCache:
     factorisation starts from the values, so a reused one factorises bit for bit as a new one
     would. Consecutive projections of a jammed layer mostly share their pattern (measured:
     146 of 149 steps of the paper's φ = 0.80 ``project`` runs), and the analysis is ≈ 7 % of
-    their contact step. ``hits`` / ``misses`` count the reuses and the analyses."""
+    their contact step. ``hits`` / ``misses`` count the reuses and the analyses; with
+    ``reuse=False`` every pattern is analysed afresh (the reference the benchmark and the tests
+    compare with)."""
 
-    def __init__(self) -> None:
+    def __init__(self, reuse: bool = True) -> None:
+        self.reuse = bool(reuse)
         self._indptr = self._indices = None
         self._last: PatternCholesky | None = None
         self.hits = self.misses = 0
+
+    @property
+    def last_pattern(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(indptr, indices) of the last pattern analysed, or None."""
+        return None if self._indptr is None else (self._indptr, self._indices)
 
     def get(self, indptr: np.ndarray, indices: np.ndarray) -> PatternCholesky:
         """A :class:`PatternCholesky` on the CSR pattern (``indptr``, ``indices``)."""
         indptr = np.asarray(indptr, dtype=np.int64)
         indices = np.asarray(indices, dtype=np.int64)
         if (
-            self._last is not None
+            self.reuse
+            and self._last is not None
             and np.array_equal(indptr, self._indptr)
             and np.array_equal(indices, self._indices)
         ):

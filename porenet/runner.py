@@ -44,7 +44,7 @@ from porenet.io import (
     write_text_atomic,
 )
 from porenet.params import SimulationConfig, check_resources, config_to_toml, load_config
-from porenet.simulation import SERIES, TIMING_KEYS, Simulation
+from porenet.simulation import SERIES, Simulation, run_time_arrays, unrecorded_origin
 from porenet.snapshots import (
     drop_after,
     is_snapshot_step,
@@ -370,11 +370,7 @@ def restart_run_time(out: str | Path) -> None:
     timed, for that run. Physics unchanged: a resume is still bit-identical."""
     out = Path(out)
     arrays = read_npz(out / CHECKPOINT)
-    arrays["run_time_s"] = np.array(0.0)
-    arrays["run_time_from_step"] = np.array(int(arrays["step"]))
-    arrays["timings_s"] = np.zeros(len(TIMING_KEYS))
-    arrays["sittings"] = np.array(0)
-    arrays["run_time_origin"] = np.array("copy")
+    arrays |= run_time_arrays(0.0, int(arrays["step"]), {}, 0, "copy")
     with deferred_signals():
         write_npz_atomic(out / CHECKPOINT, **arrays)
 
@@ -804,7 +800,7 @@ def run_time_of(summary: dict) -> RunTime:
     steps = int(summary.get("steps") or 0)
     if summary.get("run_time_s") is not None:
         start = int(summary.get("run_time_from_step") or 0)
-        origin = summary.get("run_time_origin") or ("start" if start == 0 else "copy")
+        origin = summary.get("run_time_origin") or unrecorded_origin(start)
         return RunTime(float(summary["run_time_s"]), steps - start, start == 0, origin)
     wall = float(summary.get("wall_time_s") or 0.0)
     made = float(summary.get("steps_per_s") or 0.0) * wall

@@ -48,6 +48,26 @@ TIMING_KEYS = ("triangulation", "throats", "pressure", "drag", "contacts", "book
 #: where a run's ``run_time_s`` starts counting (``Simulation.run_time_origin``)
 RUN_TIME_ORIGINS = ("start", "copy", "older checkpoint")
 
+
+def run_time_arrays(
+    run_time_s: float, from_step: int, timings: dict, sittings: int, origin: str
+) -> dict[str, np.ndarray]:
+    """The checkpoint arrays of a run's run-time count (read by ``Simulation.from_checkpoint``)."""
+    return {
+        "run_time_s": np.array(float(run_time_s)),
+        "run_time_from_step": np.array(int(from_step)),
+        "timings_s": np.array([float(timings.get(k, 0.0)) for k in TIMING_KEYS]),
+        "sittings": np.array(int(sittings)),
+        "run_time_origin": np.array(origin),
+    }
+
+
+def unrecorded_origin(from_step: int) -> str:
+    """The origin of a count that recorded none (the first code that carried the run time):
+    from the start, or from the checkpoint of a copy."""
+    return "start" if from_step == 0 else "copy"
+
+
 #: names of the per-step time series, in the order of ``timeseries.csv``
 SERIES = ("step", "time", "dt", "kappa_over_kappa0", "mean_speed", "contacts", "measure", "flips")
 
@@ -284,11 +304,13 @@ class Simulation:
             "diameter": np.array(self.diameter),
             "box": np.array([self.lx, self.ly]),
             "monitor": self.monitor.state_array(),
-            "run_time_s": np.array(self.run_time_s),
-            "run_time_from_step": np.array(self.run_time_from_step),
-            "timings_s": np.array([self.timings[k] for k in TIMING_KEYS]),
-            "sittings": np.array(self.sittings),
-            "run_time_origin": np.array(self.run_time_origin),
+            **run_time_arrays(
+                self.run_time_s,
+                self.run_time_from_step,
+                self.timings,
+                self.sittings,
+                self.run_time_origin,
+            ),
         }
         for f in dataclasses.fields(tri):
             arrays["tri_" + f.name] = np.asarray(getattr(tri, f.name))
@@ -332,7 +354,7 @@ class Simulation:
             timings = np.asarray(arrays["timings_s"], dtype=float)
             sittings = int(arrays["sittings"])
             # (absent from the checkpoints of the first code that carried the run time)
-            origin = str(arrays.get("run_time_origin", "start" if start == 0 else "copy"))
+            origin = str(arrays.get("run_time_origin", unrecorded_origin(start)))
         except KeyError as exc:
             raise InputError(f"checkpoint is missing the array {exc.args[0]!r}") from None
         except (TypeError, ValueError):

@@ -610,11 +610,6 @@ def test_the_projections_reuse_analysed_patterns_with_the_same_bits():
     from porenet.params import SimulationConfig
     from porenet.simulation import NetworkState, Simulation
 
-    class Afresh(PatternCache):
-        def get(self, indptr, indices):
-            self._last = None
-            return super().get(indptr, indices)
-
     data = np.load(Path(__file__).parents[1] / "benchmarks" / "data" / "late_40x40_phi080.npz")
     cfg = SimulationConfig().with_overrides(
         {
@@ -636,7 +631,7 @@ def test_the_projections_reuse_analysed_patterns_with_the_same_bits():
             sim.step()
         return sim
 
-    reused, afresh = run(None), run(Afresh())
+    reused, afresh = run(None), run(PatternCache(reuse=False))
     assert reused.neighbours.patterns.hits > 0 and afresh.neighbours.patterns.hits == 0
     assert np.array_equal(reused.state.positions, afresh.state.positions)
     assert np.array_equal(reused.state.velocities, afresh.state.velocities)
