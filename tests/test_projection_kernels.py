@@ -86,6 +86,39 @@ def max_step_reference(x: np.ndarray, dx: np.ndarray) -> float:
     return min(1.0, float((-x[neg] / dx[neg]).min())) if neg.any() else 1.0
 
 
+def gram_reference(rows: _Rows) -> sp.csc_matrix:
+    """``_Rows.gram`` as scipy computed it: the rows in CSR times their transpose."""
+    if rows._gram is None:
+        kp, nc = rows.kp, rows.nc
+        indptr = np.concatenate((np.arange(0, 4 * kp + 1, 4), 4 * kp + np.arange(1, nc - kp + 1)))
+        a_mat = sp.csr_matrix(
+            (
+                np.concatenate((rows.pvals.ravel(), rows.wvals)),
+                np.concatenate((rows.pcols.ravel(), rows.wcols)),
+                indptr,
+            ),
+            shape=(nc, 2 * rows.ng),
+        )
+        m = (a_mat @ a_mat.T).tocsc()
+        m.sort_indices()
+        rows._gram = m
+    return rows._gram
+
+
+def masked_gram_values_reference(data, rows_e, cols_e, diag, on, shift):
+    out = np.where(on[rows_e] & on[cols_e], data, 0.0)
+    out[diag] += np.where(on, shift, 1.0)
+    return out
+
+
+def unique_inverse_reference(values, size):
+    return np.unique(values, return_inverse=True)
+
+
+def members_reference(values, table):
+    return np.isin(values, table)
+
+
 def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     a, b = np.asarray(a), np.asarray(b)
     return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
@@ -194,3 +227,134 @@ def test_jammed_projection_unchanged_by_the_kernels(monkeypatch):
     slow = resolve_contacts(pos, dx, d, lx, y_bounds)
     assert fast.n_newton > 0
     assert same_bits(fast.dx, slow.dx)
+
+
+def axis_rows(seed: int, ng: int = 40, kp: int = 90, nw: int = 10) -> _Rows:
+    """Rows with normals along the axes and pinned grains: Gram entries that are exact zeros
+    (orthogonal normals, or a pinned grain's zero entries), which scipy's product drops."""
+    rng = np.random.default_rng(seed)
+    pa = rng.integers(0, ng, kp)
+    pb = (pa + rng.integers(1, ng, kp)) % ng
+    nrm = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[rng.integers(0, 4, kp)]
+    mob = rng.random(ng) > 0.3
+    walls = rng.choice(ng, nw, replace=False)
+    return _Rows.with_walls(ng, pa, pb, nrm, mob, walls[: nw // 2], walls[nw // 2 :])
+
+
+def gram_systems():
+    empty = np.empty(0, np.int64)
+    yield from (random_rows(seed) for seed in range(4))
+    yield from (axis_rows(seed) for seed in range(4))
+    yield _Rows.with_walls(
+        5, np.array([0, 1]), np.array([1, 2]), np.eye(2), np.ones(5, bool), empty, empty
+    )
+    yield _Rows.with_walls(
+        3, empty, empty, np.empty((0, 2)), np.ones(3, bool), np.array([0]), np.array([2])
+    )
+    yield _Rows.with_walls(3, empty, empty, np.empty((0, 2)), np.ones(3, bool), empty, empty)
+
+
+def test_gram_matches_scipy_bit_for_bit():
+    for rows in gram_systems():
+        got, ref = rows.gram(), gram_reference(copy_rows(rows))
+        assert got.shape == ref.shape and got.has_sorted_indices
+        for name in ("data", "indices", "indptr"):
+            assert same_bits(getattr(got, name), getattr(ref, name)), name
+    # the axis-aligned rows do have entries whose sums are exact zeros (dropped by both)
+    rows = axis_rows(0)
+    ones = copy_rows(rows)
+    ones.pvals = np.ones_like(rows.pvals)
+    ones.wvals = np.ones_like(rows.wvals)
+    assert rows.gram().nnz < gram_reference(ones).nnz
+
+
+def copy_rows(rows: _Rows) -> _Rows:
+    """The same constraint rows, with nothing computed yet."""
+    out = _Rows.__new__(_Rows)
+    out.__dict__.update(rows.__dict__)
+    out._gram = out._cholesky = out._layout = None
+    return out
+
+
+def test_masked_gram_values_match_numpy_bit_for_bit():
+    rng = np.random.default_rng(21)
+    tested = 0
+    for rows in gram_systems():
+        rows_e, cols_e, diag = rows.gram_layout()
+        if diag.size != rows.nc:  # (a row of two pinned grains: never built by the solvers)
+            continue
+        tested += 1
+        for share in (0.0, 0.5, 1.0):
+            on = rng.random(rows.nc) < share
+            shift = float(rng.uniform(1e-9, 1.0))
+            data = rows.gram().data
+            assert same_bits(
+                pk.masked_gram_values(data, rows_e, cols_e, diag, on, shift),
+                masked_gram_values_reference(data, rows_e, cols_e, diag, on, shift),
+            )
+    assert tested >= 3
+
+
+def test_members_match_isin():
+    rng = np.random.default_rng(22)
+    for size, table_size in ((500, 300), (0, 10), (40, 0), (1, 1)):
+        values = rng.integers(0, 900, size).astype(np.int64)
+        table = rng.integers(0, 900, table_size).astype(np.int64)
+        assert np.array_equal(pk.members(values, table), np.isin(values, table))
+
+
+def test_clip_matches_numpy_bit_for_bit():
+    rng = np.random.default_rng(23)
+    special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 0.1, 10.0, 1e-300])
+    x = np.concatenate((spread(rng, 400), special))
+    for lo, hi in ((0.1, 10.0), (0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (2.0, 2.0), (-np.inf, 1.0)):
+        assert same_bits(pk.clip(x, lo, hi), np.clip(x, lo, hi)), (lo, hi)
+
+
+def _stepped(state_file: str, rule: str, push: str, steps: int):
+    from pathlib import Path
+
+    from porenet.params import SimulationConfig
+    from porenet.simulation import NetworkState, Simulation
+
+    data = np.load(Path(__file__).parents[1] / "benchmarks" / "data" / state_file)
+    cfg = SimulationConfig().with_overrides(
+        {
+            "network.nx": 40,
+            "network.ny": 40,
+            "network.porosity": float(data["porosity"]),
+            "run.checkpoint_every": 10**6,
+            "dynamics.contact_rule": rule,
+            "dynamics.line_push": push,
+        }
+    )
+    state = NetworkState(0, 0.0, data["positions"].copy(), data["velocities"].copy())
+    sim = Simulation(cfg, state=state)
+    for _ in range(steps):
+        sim.step()
+    return sim.state
+
+
+@pytest.mark.parametrize(
+    "state_file, rule, push, steps",
+    [
+        ("late_40x40_phi080.npz", "stop", "project", 4),  # interior point method and polish
+        ("slide_40x40_phi071.npz", "slide", "along_flow", 2),  # both projections of a step
+    ],
+)
+def test_projection_steps_unchanged_by_the_set_up_kernels(
+    monkeypatch, state_file, rule, push, steps
+):
+    """Whole steps of the two rules that run the projection QPs on stored 40×40 states: the same
+    positions and velocities bit for bit with the numpy and scipy statements patched back in
+    place of the compiled Gram product, grain numbering, masked Gram values, loaded-pair
+    lookup and clip."""
+    fast = _stepped(state_file, rule, push, steps)
+    monkeypatch.setattr(_Rows, "gram", gram_reference)
+    monkeypatch.setattr(pk, "unique_inverse", unique_inverse_reference)
+    monkeypatch.setattr(pk, "masked_gram_values", masked_gram_values_reference)
+    monkeypatch.setattr(pk, "members", members_reference)
+    monkeypatch.setattr(pk, "clip", np.clip)
+    slow = _stepped(state_file, rule, push, steps)
+    assert same_bits(fast.positions, slow.positions)
+    assert same_bits(fast.velocities, slow.velocities)

@@ -20,12 +20,132 @@ from numba import njit
 __all__ = [
     "apply_rows",
     "apply_rows_transposed",
+    "clip",
     "count_distinct",
     "gram_block_csc",
+    "gram_csc",
     "largest_step",
+    "masked_gram_values",
+    "members",
     "subtract_rows_transposed",
     "unique_inverse",
 ]
+
+
+@njit(cache=True)
+def gram_csc(pcols, pvals, wcols, wvals, size):  # pragma: no cover - compiled
+    """M = AAᵀ (nc × nc) of the rows (A: ``size`` coordinates) as scipy computes
+    ``(a_mat @ a_mat.T).tocsc()`` for ``a_mat`` the rows in CSR (a pair row's four entries in
+    their order, then the wall rows): returns (data, indices, indptr) of M in CSC with sorted
+    indices (int32 indices, as scipy's for these sizes).
+
+    Bit for bit scipy's arithmetic: Aᵀ converted to CSR lists each coordinate's rows in
+    ascending order; ``csr_matmat`` accumulates entry (i, k) of row i over row i's entries in
+    their order, starting from 0, and drops the entries whose sum is zero (explicit zeros of a
+    pinned grain or exactly orthogonal normals); the CSC conversion keeps each column's rows in
+    ascending order."""
+    kp = pcols.shape[0]
+    nw = wcols.shape[0]
+    nc = kp + nw
+    # Aᵀ in CSR: the rows touching each coordinate, ascending
+    tp = np.zeros(size + 1, np.int64)
+    for k in range(kp):
+        for t in range(4):
+            tp[pcols[k, t] + 1] += 1
+    for k in range(nw):
+        tp[wcols[k] + 1] += 1
+    for v in range(size):
+        tp[v + 1] += tp[v]
+    t_rows = np.empty(tp[size], np.int64)
+    t_vals = np.empty(tp[size], np.float64)
+    fill = tp[:size].copy()
+    for k in range(kp):
+        for t in range(4):
+            c = pcols[k, t]
+            t_rows[fill[c]] = k
+            t_vals[fill[c]] = pvals[k, t]
+            fill[c] += 1
+    for k in range(nw):
+        c = wcols[k]
+        t_rows[fill[c]] = kp + k
+        t_vals[fill[c]] = wvals[k]
+        fill[c] += 1
+    # M = A·Aᵀ in CSR, row by row (scipy's csr_matmat: a linked list of the touched columns)
+    cap = 16 * nc + 1
+    r_ptr = np.zeros(nc + 1, np.int64)
+    r_col = np.empty(cap, np.int64)
+    r_val = np.empty(cap, np.float64)
+    sums = np.zeros(nc, np.float64)
+    nxt = np.full(nc, -1, np.int64)
+    nnz = 0
+    for i in range(nc):
+        head = -2
+        length = 0
+        for e in range(4 if i < kp else 1):
+            if i < kp:
+                j = pcols[i, e]
+                v = pvals[i, e]
+            else:
+                j = wcols[i - kp]
+                v = wvals[i - kp]
+            for q in range(tp[j], tp[j + 1]):
+                k = t_rows[q]
+                sums[k] += v * t_vals[q]
+                if nxt[k] == -1:
+                    nxt[k] = head
+                    head = k
+                    length += 1
+        if nnz + length > r_col.shape[0]:
+            grow = max(2 * r_col.shape[0], nnz + length)
+            r_col = _grown(r_col, grow)
+            r_val = _grown(r_val, grow)
+        for _ in range(length):
+            if sums[head] != 0.0:
+                r_col[nnz] = head
+                r_val[nnz] = sums[head]
+                nnz += 1
+            temp = head
+            head = nxt[head]
+            nxt[temp] = -1
+            sums[temp] = 0.0
+        r_ptr[i + 1] = nnz
+    # to CSC (scipy's csr_tocsc): each column's rows in ascending order
+    indptr = np.zeros(nc + 1, np.int32)
+    for q in range(nnz):
+        indptr[r_col[q] + 1] += 1
+    for c in range(nc):
+        indptr[c + 1] += indptr[c]
+    indices = np.empty(nnz, np.int32)
+    data = np.empty(nnz, np.float64)
+    slot = indptr[:nc].astype(np.int64)
+    for i in range(nc):
+        for q in range(r_ptr[i], r_ptr[i + 1]):
+            c = r_col[q]
+            indices[slot[c]] = i
+            data[slot[c]] = r_val[q]
+            slot[c] += 1
+    return data, indices, indptr
+
+
+@njit(cache=True)
+def _grown(a, size):  # pragma: no cover - compiled
+    out = np.empty(size, a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+@njit(cache=True)
+def members(values, table):  # pragma: no cover - compiled
+    """``np.isin(values, table)`` for integer arrays: whether each value occurs in ``table``."""
+    t = np.sort(table)
+    out = np.zeros(values.shape[0], np.bool_)
+    if t.shape[0] == 0:
+        return out
+    pos = np.searchsorted(t, values)
+    for k in range(values.shape[0]):
+        p = pos[k]
+        out[k] = p < t.shape[0] and t[p] == values[k]
+    return out
 
 
 @njit(cache=True)
@@ -184,3 +304,32 @@ def largest_step(x, dx):  # pragma: no cover - compiled
     if not found or nan:
         return 1.0
     return min(1.0, m)
+
+
+@njit(cache=True)
+def masked_gram_values(data, rows, cols, diag, on, shift):  # pragma: no cover - compiled
+    """The values of M[sel][:, sel] + shift·I on M's whole pattern, identity rows outside
+    ``sel`` (``on``): ``np.where(on[rows] & on[cols], data, 0.0)``, then the diagonal entries
+    (positions ``diag``, one per column in column order) plus ``np.where(on, shift, 1.0)``."""
+    out = np.empty(data.shape[0], np.float64)
+    for p in range(data.shape[0]):
+        out[p] = data[p] if on[rows[p]] and on[cols[p]] else 0.0
+    for c in range(diag.shape[0]):
+        out[diag[c]] += shift if on[c] else 1.0
+    return out
+
+
+@njit(cache=True)
+def clip(x, lo, hi):  # pragma: no cover - compiled
+    """``np.clip(x, lo, hi)`` for floats and bounds that are not NaN (numpy's own treatment of
+    a NaN bound changed between versions): numpy's loop, min(max(x, lo), hi) with
+    max(a, b) = a > b ? a : b and min(a, b) = a < b ? a : b, a NaN in x kept."""
+    out = np.empty(x.shape[0], np.float64)
+    for k in range(x.shape[0]):
+        v = x[k]
+        if not v != v:
+            v = v if v > lo else lo
+        if not v != v:
+            v = v if v < hi else hi
+        out[k] = v
+    return out

@@ -379,7 +379,7 @@ def resolve_contacts(
         w = dist2 < near * near
         wi, wj, wshift, wsep0 = i[w], j[w], shift[w], sep0[w]
         wsi, wsj = share_i[w], share_j[w]
-        grains, inv = np.unique(np.concatenate((wi, wj)), return_inverse=True)
+        grains, inv = _pk.unique_inverse(np.concatenate((wi, wj)), n)
         li, lj = inv[: wi.size], inv[wi.size :]
         ng = grains.size
         p0 = pos[grains]
@@ -483,7 +483,7 @@ def resolve_contacts(
     max_overlap = float(max(0.0, (d - dist.min()) / d)) if dist.size else 0.0
     touch = dist <= d * (1.0 + contact_gap)
     pairs = np.column_stack((i[touch], j[touch])).astype(np.intp)
-    loaded = np.isin(i[touch].astype(np.int64) * n + j[touch], loaded_keys)
+    loaded = _pk.members(i[touch].astype(np.int64) * n + j[touch], loaded_keys)
     normals = sep[touch] / dist[touch][:, None]
     y = q[:, 1]
     gap = contact_gap * d
@@ -582,20 +582,13 @@ class _Rows:
 
         Every diagonal entry is stored and ≥ 1 (a row has a unit normal on a mobile grain)."""
         if self._gram is None:
-            kp, nc = self.kp, self.nc
-            indptr = np.concatenate(
-                (np.arange(0, 4 * kp + 1, 4), 4 * kp + np.arange(1, nc - kp + 1))
+            # (a compiled pass with scipy's arithmetic for (A @ A.T).tocsc(), bit for bit:
+            # the sparse product and its format conversions were ≈ 7 % of a `project` step)
+            data, indices, indptr = _pk.gram_csc(
+                self.pcols, self.pvals, self.wcols, self.wvals, 2 * self.ng
             )
-            a_mat = sp.csr_matrix(
-                (
-                    np.concatenate((self.pvals.ravel(), self.wvals)),
-                    np.concatenate((self.pcols.ravel(), self.wcols)),
-                    indptr,
-                ),
-                shape=(nc, 2 * self.ng),
-            )
-            m = (a_mat @ a_mat.T).tocsc()
-            m.sort_indices()
+            m = sp.csc_matrix((data, indices, indptr), shape=(self.nc, self.nc))
+            m.has_sorted_indices = True
             self._gram = m
         return self._gram
 
@@ -630,8 +623,7 @@ class _Rows:
         rows_e, cols_e, diag = self.gram_layout()
         on = np.zeros(self.nc, dtype=bool)
         on[sel] = True
-        data = np.where(on[rows_e] & on[cols_e], self.gram().data, 0.0)
-        data[diag] += np.where(on, shift, 1.0)
+        data = _pk.masked_gram_values(self.gram().data, rows_e, cols_e, diag, on, shift)
         version = [chol.factor(data)]
         full = np.zeros(self.nc)
 
@@ -690,7 +682,8 @@ class _Rows:
                     diag_pivot_thresh=0.0,
                     options={"SymmetricMode": True},
                 ).solve
-            pc, pv = self.pcols[rp], self.pvals[rp]
+            # (np.take: the same rows as fancy indexing, without its ≈ 4× overhead on 2-D arrays)
+            pc, pv = np.take(self.pcols, rp, axis=0), np.take(self.pvals, rp, axis=0)
             wc, wv = self.wcols[rw], self.wvals[rw]
 
             def solve_dual(b: np.ndarray) -> np.ndarray:
@@ -976,7 +969,7 @@ def _centrality_correctors(
             break
         trial = min(1.0, 1.5 * alpha + 0.1)
         v = (lam + trial * dl) * (s + trial * ds)
-        target = np.clip(v, 0.1 * mu_target, 10.0 * mu_target)
+        target = _pk.clip(v, 0.1 * mu_target, 10.0 * mu_target)
         corr = np.maximum(target - v, -10.0 * mu_target)
         # M Δλ − Δs = 0, s Δλ + λ Δs = corr
         dl_c = solve(corr / lam)
@@ -1210,7 +1203,7 @@ def remove_approach_velocity(
         return vel
     # the QP on the grains of the contacts (the other wall grains are done: a clamp is their
     # projection); dimensionless with the largest speed
-    grains, inv = np.unique(np.concatenate((i, j)), return_inverse=True)
+    grains, inv = _pk.unique_inverse(np.concatenate((i, j)), n)
     li, lj = inv[: i.size], inv[i.size :]
     mob = mobile[grains]
     on_low = np.zeros(n, dtype=bool)
