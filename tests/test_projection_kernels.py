@@ -358,3 +358,18 @@ def test_projection_steps_unchanged_by_the_set_up_kernels(
     slow = _stepped(state_file, rule, push, steps)
     assert same_bits(fast.positions, slow.positions)
     assert same_bits(fast.velocities, slow.velocities)
+
+
+def test_rows_of_is_fancy_indexing():
+    from porenet.contacts.slide import _rows_of
+
+    rng = np.random.default_rng(24)
+    a = spread(rng, 2 * 300).reshape(300, 2)
+    for index in (
+        rng.integers(0, 300, 1000),
+        rng.random(300) < 0.4,
+        np.zeros(0, np.int64),
+        np.zeros(300, bool),
+        np.arange(300)[::-1],
+    ):
+        assert same_bits(_rows_of(a, index), a[index])

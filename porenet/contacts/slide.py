@@ -230,8 +230,17 @@ class NeighbourList:
         return i, j, shift
 
 
+def _rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``a[index]`` for a 2-D ``a`` and an integer or boolean ``index``: the same rows, by
+    ``np.take``/``np.compress`` (numpy's fancy indexing of 2-D arrays costs ≈ 5× as much:
+    216 against 35 µs for 2 × 5000 rows here, a tenth of a `project` step in all)."""
+    if index.dtype == np.bool_:
+        return np.compress(index, a, axis=0)
+    return np.take(a, index, axis=0)
+
+
 def _separation(q: np.ndarray, i: np.ndarray, j: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    sep = q[i] - q[j]
+    sep = _rows_of(q, i) - _rows_of(q, j)
     sep[:, 0] -= shift
     return sep
 
@@ -377,13 +386,13 @@ def resolve_contacts(
             break
         # the working set: pairs near contact, with grain-local arrays
         w = dist2 < near * near
-        wi, wj, wshift, wsep0 = i[w], j[w], shift[w], sep0[w]
+        wi, wj, wshift, wsep0 = i[w], j[w], shift[w], _rows_of(sep0, w)
         wsi, wsj = share_i[w], share_j[w]
         grains, inv = _pk.unique_inverse(np.concatenate((wi, wj)), n)
         li, lj = inv[: wi.size], inv[wi.size :]
         ng = grains.size
-        p0 = pos[grains]
-        st = step[grains]
+        p0 = _rows_of(pos, grains)
+        st = _rows_of(step, grains)
         mob = mobile[grains]
         inner = jacobi_sweeps + 1 if try_qp else 200
         for sweep in range(inner):
@@ -484,7 +493,7 @@ def resolve_contacts(
     touch = dist <= d * (1.0 + contact_gap)
     pairs = np.column_stack((i[touch], j[touch])).astype(np.intp)
     loaded = _pk.members(i[touch].astype(np.int64) * n + j[touch], loaded_keys)
-    normals = sep[touch] / dist[touch][:, None]
+    normals = _rows_of(sep, touch) / dist[touch][:, None]
     y = q[:, 1]
     gap = contact_gap * d
     wall_low = np.flatnonzero(y <= ylo + gap)
@@ -653,13 +662,13 @@ class _Rows:
             cols = lc_p = lc_w = None  # (the dual solve needs no local coordinates)
         else:
             cols, inv = _pk.unique_inverse(
-                np.concatenate((self.pcols[rp].ravel(), self.wcols[rw])), 2 * self.ng
+                np.concatenate((_rows_of(self.pcols, rp).ravel(), self.wcols[rw])), 2 * self.ng
             )
             lc_p = inv[: 4 * npr]
             lc_w = inv[4 * npr :]
         if m <= _DENSE_MAX:
             a = np.zeros((npr + nw, m))
-            a[np.repeat(np.arange(npr), 4), lc_p] = self.pvals[rp].ravel()
+            a[np.repeat(np.arange(npr), 4), lc_p] = _rows_of(self.pvals, rp).ravel()
             a[npr + np.arange(nw), lc_w] = self.wvals[rw]
             h = rho * (a.T @ a)
             h.flat[:: m + 1] += 1.0
@@ -682,8 +691,7 @@ class _Rows:
                     diag_pivot_thresh=0.0,
                     options={"SymmetricMode": True},
                 ).solve
-            # (np.take: the same rows as fancy indexing, without its ≈ 4× overhead on 2-D arrays)
-            pc, pv = np.take(self.pcols, rp, axis=0), np.take(self.pvals, rp, axis=0)
+            pc, pv = _rows_of(self.pcols, rp), _rows_of(self.pvals, rp)
             wc, wv = self.wcols[rw], self.wvals[rw]
 
             def solve_dual(b: np.ndarray) -> np.ndarray:
@@ -695,7 +703,9 @@ class _Rows:
         else:
             r = np.sqrt(rho)
             indices = np.concatenate((lc_p, lc_w, np.arange(m)))
-            data = np.concatenate((r * self.pvals[rp].ravel(), r * self.wvals[rw], np.ones(m)))
+            data = np.concatenate(
+                (r * _rows_of(self.pvals, rp).ravel(), r * self.wvals[rw], np.ones(m))
+            )
             indptr = np.concatenate(
                 (
                     np.arange(0, 4 * npr + 1, 4),
@@ -1187,7 +1197,7 @@ def remove_approach_velocity(
         return vel
     i, j = pr[:, 0], pr[:, 1]
     keep = mobile[i] | mobile[j]
-    i, j, nm = i[keep], j[keep], nm[keep]
+    i, j, nm = i[keep], j[keep], _rows_of(nm, keep)
     if guess is not None:
         guess = np.asarray(guess, dtype=bool)
         if guess.shape != (pr.shape[0],):
@@ -1197,7 +1207,7 @@ def remove_approach_velocity(
     vtol = rtol * speed
 
     def approaching(u: np.ndarray) -> np.ndarray:
-        return ((u[i] - u[j]) * nm).sum(axis=1) < -vtol
+        return ((_rows_of(u, i) - _rows_of(u, j)) * nm).sum(axis=1) < -vtol
 
     if not approaching(vel).any():
         return vel
@@ -1214,10 +1224,10 @@ def remove_approach_velocity(
     wh = np.flatnonzero(on_high[grains] & mob)
     patterns = neighbours.patterns if neighbours is not None else None
     rows = _Rows.with_walls(grains.size, li, lj, nm, mob, wl, wh, patterns)
-    v0 = free[grains] / speed
+    v0 = _rows_of(free, grains) / speed
     g = np.concatenate(
         (
-            -((v0[li] - v0[lj]) * nm).sum(axis=1),
+            -((_rows_of(v0, li) - _rows_of(v0, lj)) * nm).sum(axis=1),
             wall_vy / speed - v0[wl, 1],
             v0[wh, 1] - wall_vy / speed,
         )
