@@ -3,10 +3,12 @@
 The slide rule and the ``project`` push-back spend most of a step in the active-set solver's
 set-up of its Newton matrices, not in their factorisations (measured at 40×40 grains, jammed
 pile: 12 ms of a 24 ms step in ``_Rows.newton_solver``, 4 ms of it gathering Gram blocks with
-numpy index arithmetic and 2 ms in ``np.unique``). These kernels do the same index work and the
-same floating-point operations in the same order as the numpy statements they replace, so the
-results are bit for bit those of the numpy path; ``tests/test_projection_kernels.py`` compares
-them with those statements (kept there as the plain-numpy reference).
+numpy index arithmetic and 2 ms in ``np.unique``), and the interior point method's in the Gram
+matrix (scipy's sparse product, 0.8 ms a QP at 1684 rows) and numpy's set and clip routines.
+These kernels do the same index work and the same floating-point operations in the same order
+as the numpy and scipy statements they replace, so the results are bit for bit those of the
+numpy path; ``tests/test_projection_kernels.py`` compares them with those statements (kept
+there as the plain-numpy reference).
 
 Constraint rows as in :class:`porenet.contacts.slide._Rows`: a pair row k has four entries
 (``pcols[k]``, ``pvals[k]``), a wall row one (``wcols``, ``wvals``).
