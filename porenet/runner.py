@@ -370,7 +370,7 @@ def restart_run_time(out: str | Path) -> None:
     timed, for that run. Physics unchanged: a resume is still bit-identical."""
     out = Path(out)
     arrays = read_npz(out / CHECKPOINT)
-    arrays |= run_time_arrays(0.0, int(arrays["step"]), {}, 0, "copy")
+    arrays |= run_time_arrays(0.0, int(arrays["step"]), {}, 0, "copy", [])
     with deferred_signals():
         write_npz_atomic(out / CHECKPOINT, **arrays)
 
@@ -651,7 +651,7 @@ def deferred_signals() -> Iterator[list[int]]:
 def _drive(sim: Simulation, out: Path, progress: Progress | None) -> dict:
     t0 = time.perf_counter()
     start_step, earlier = sim.state.step, sim.run_time_s  # the checkpoint's run time
-    sim.sittings += 1
+    sim.begin_sitting()
     status = "step cap"
     # the whole stop, final files included, inside stop_requests: a signal between the run
     # and the held-back writing of the final files does not kill the process
@@ -772,6 +772,8 @@ def finish(
         "run_time_from_step": sim.run_time_from_step,
         "run_time_origin": sim.run_time_origin,
         "sittings": sim.sittings,
+        # the sittings' computing, [start, end] in epoch s (None: earlier ones not recorded)
+        "sitting_intervals": sim.sittings_so_far(wall_time),
         "timings_s": timings,
     }
     write_json_atomic(out / SUMMARY, summary)

@@ -50,16 +50,26 @@ RUN_TIME_ORIGINS = ("start", "copy", "older checkpoint")
 
 
 def run_time_arrays(
-    run_time_s: float, from_step: int, timings: dict, sittings: int, origin: str
+    run_time_s: float,
+    from_step: int,
+    timings: dict,
+    sittings: int,
+    origin: str,
+    intervals: list | None = None,
 ) -> dict[str, np.ndarray]:
-    """The checkpoint arrays of a run's run-time count (read by ``Simulation.from_checkpoint``)."""
-    return {
+    """The checkpoint arrays of a run's run-time count (read by ``Simulation.from_checkpoint``);
+    ``intervals``: the sittings' computing intervals (``Simulation.sittings_so_far``), left out
+    when not recorded (None)."""
+    arrays = {
         "run_time_s": np.array(float(run_time_s)),
         "run_time_from_step": np.array(int(from_step)),
         "timings_s": np.array([float(timings.get(k, 0.0)) for k in TIMING_KEYS]),
         "sittings": np.array(int(sittings)),
         "run_time_origin": np.array(origin),
     }
+    if intervals is not None:
+        arrays["sitting_intervals"] = np.asarray(intervals, dtype=float).reshape(-1, 2)
+    return arrays
 
 
 def unrecorded_origin(from_step: int) -> str:
@@ -146,6 +156,33 @@ class Simulation:
         #: sittings (runner invocations) that computed those steps: 0 before the first; for an
         #: older checkpoint at a step > 0 unknown, so 1 (at least the one that wrote it)
         self.sittings = 0 if self.state.step == 0 else 1
+        #: the earlier sittings' computing as wall-clock intervals [start, end] (epoch s), each
+        #: up to its last checkpoint (the steps after it are computed again); None when not
+        #: recorded (a checkpoint of older code)
+        self.sitting_intervals: list[tuple[float, float]] | None = (
+            [] if self.state.step == 0 else None
+        )
+        #: when this sitting began computing (epoch s) and the run time then (:meth:`begin_sitting`)
+        self.sitting_start: float | None = None
+        self._sitting_run_time = 0.0
+
+    def begin_sitting(self) -> None:
+        """A runner invocation starts computing this run (one more sitting)."""
+        self.sittings += 1
+        self.sitting_start = time.time()
+        self._sitting_run_time = self.run_time_s
+
+    def sittings_so_far(self, elapsed: float | None = None) -> list[tuple[float, float]] | None:
+        """The computing intervals of all sittings so far, or None when the earlier ones were not
+        recorded. This sitting's lasts ``elapsed`` seconds (default: the run time it has added,
+        i.e. up to the last step), so that its length is the sitting's share of ``run_time_s``."""
+        if self.sitting_intervals is None:
+            return None
+        if self.sitting_start is None:
+            return list(self.sitting_intervals)
+        if elapsed is None:
+            elapsed = self.run_time_s - self._sitting_run_time
+        return [*self.sitting_intervals, (self.sitting_start, self.sitting_start + elapsed)]
 
     def reset_solver(self) -> None:
         """Start the pressure solver afresh (its lagged factorisation and warm start)."""
@@ -310,6 +347,7 @@ class Simulation:
                 self.timings,
                 self.sittings,
                 self.run_time_origin,
+                self.sittings_so_far(),
             ),
         }
         for f in dataclasses.fields(tri):
@@ -374,7 +412,25 @@ class Simulation:
             raise InputError("checkpoint's run time is damaged: " + ", ".join(bad))
         self.run_time_s, self.run_time_from_step, self.sittings = run_time, start, sittings
         self.run_time_origin = origin
+        self.sitting_intervals = _sitting_intervals(arrays)
         self.timings = dict(zip(TIMING_KEYS, timings.tolist(), strict=True))
+
+
+def _sitting_intervals(arrays: dict[str, np.ndarray]) -> list[tuple[float, float]] | None:
+    """A checkpoint's sitting intervals (None: not recorded, by older code); damaged ones are
+    an :class:`InputError`."""
+    if "sitting_intervals" not in arrays:
+        return None
+    try:
+        iv = np.asarray(arrays["sitting_intervals"], dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("checkpoint's sitting intervals are damaged (not numbers)") from None
+    if iv.ndim != 2 or iv.shape[1] != 2 or not np.isfinite(iv).all() or (iv[:, 1] < iv[:, 0]).any():
+        raise InputError(
+            f"checkpoint's sitting intervals are damaged: shape {iv.shape}, allowed (k, 2) "
+            "finite [start, end] pairs with end >= start"
+        )
+    return [(float(a), float(b)) for a, b in iv]
 
 
 def grain_reynolds_number(config: SimulationConfig, speed: float) -> float:

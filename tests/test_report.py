@@ -713,3 +713,41 @@ def test_an_interrupted_report_exits_130_with_one_line(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("report: interrupted;") and "Traceback" not in err
     assert "the same command resumes" in err
+
+
+def test_the_busy_time_covers_every_recorded_sitting(tmp_path):
+    """run_makespan's busy time is the union of the sittings' computing intervals when the
+    summaries record them, and the last sitting of older summaries (then a lower bound, and the
+    page says "at least")."""
+    import os
+
+    from verification.report import _busy_text, _sittings_counted, run_makespan
+
+    def run(rel, end, **summary):
+        folder = tmp_path / rel
+        folder.mkdir(parents=True)
+        (folder / "config.toml").write_text("")
+        os.utime(folder / "config.toml", (1000.0, 1000.0))
+        (folder / "summary.json").write_text(json.dumps(summary))
+        os.utime(folder / "summary.json", (end, end))
+
+    # two sittings (1000–1100, then 5000–5050): 150 s of computing, not 50
+    run("a", 5050.0, wall_time_s=50.0, sittings=2, sitting_intervals=[[1000, 1100], [5000, 5050]])
+    # one sitting, overlapping the first: 1050–1200
+    run("b", 1200.0, wall_time_s=150.0, sittings=1, sitting_intervals=[[1050, 1200]])
+    span = run_makespan(tmp_path)
+    assert span["busy_s"] == 250.0 and span["run_s"] == 300.0
+    assert (span["runs"], span["resumed"], span["unrecorded"]) == (2, 1, 0)
+    assert span["makespan_s"] == 4050.0
+    assert (
+        _busy_text(span) == "4.2 min"
+        and _sittings_counted(span) == "over every sitting of every run"
+    )
+    # a resumed run of older code: only its last sitting (5400–5500) is known
+    run("c", 5500.0, wall_time_s=100.0, sittings=2)
+    # damaged intervals count as unrecorded
+    run("d", 5600.0, wall_time_s=10.0, sittings=3, sitting_intervals=[[5, 1]])
+    span = run_makespan(tmp_path)
+    assert span["busy_s"] == 250.0 + 100.0 + 10.0 and span["unrecorded"] == 2
+    assert _busy_text(span).startswith("at least ")
+    assert "of the 2 runs whose sittings are not recorded" in _sittings_counted(span)

@@ -251,6 +251,15 @@ def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
         assert second["timings_s"][k] > earlier  # the split too is summed over the sittings
     took = run_time_of(second)
     assert took.complete and took.steps == 60 and took.seconds == second["run_time_s"]
+    # the sittings' wall-clock intervals: the first up to its checkpoint at step 20 (its steps
+    # 21–33 were computed again), then the second whole
+    (a0, b0), (a1, b1) = first["sitting_intervals"][0], at_20["sitting_intervals"][0]
+    assert len(first["sitting_intervals"]) == 1 and at_20["sitting_intervals"].shape == (1, 2)
+    assert a0 == a1 and a1 < b1 < b0 and b1 - a1 >= 20 * pause
+    assert [tuple(iv) for iv in second["sitting_intervals"][:1]] == [(a1, b1)]
+    (a2, b2) = second["sitting_intervals"][1]
+    assert len(second["sitting_intervals"]) == 2 and b1 < a2 < b2
+    assert b2 - a2 == pytest.approx(second["wall_time_s"], abs=0.5)
 
     # a checkpoint of older code (no run time): only the steps since it are counted
     arrays = read_npz(out / "checkpoint.npz")
@@ -261,6 +270,7 @@ def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
     third = resume_run(out, progress=None, max_steps=80)
     assert third["run_time_from_step"] == 60 and third["run_time_s"] == third["wall_time_s"]
     assert third["sittings"] == 2  # (at least) the one that wrote the checkpoint, and this one
+    assert third["sitting_intervals"] is None  # the earlier sittings were not recorded
     took = run_time_of(third)
     assert not took.complete and took.steps == 20
 
@@ -286,6 +296,7 @@ def test_run_time_of_copies_steady_resumes_and_damaged_checkpoints(tmp_path):
     )
     took = run_time_of(copy)
     assert took.steps == 20 and not took.complete and took.origin == "copy"
+    assert len(copy["sitting_intervals"]) == 1  # the copy's own sitting (its count restarted)
     assert "run time: " in porenet_show_text(out) and "over the last 20 steps" in porenet_show_text(
         out
     )
@@ -304,6 +315,12 @@ def test_run_time_of_copies_steady_resumes_and_damaged_checkpoints(tmp_path):
         ("run_time_origin", np.array("later"), "run_time_origin = later (allowed start or"),
         ("timings_s", np.zeros(2), "timings_s shape = (2,)"),
         ("run_time_s", np.array("x"), "damaged (not numbers)"),
+        (
+            "sitting_intervals",
+            np.array([[2.0, 1.0]]),
+            "sitting intervals are damaged: shape (1, 2)",
+        ),
+        ("sitting_intervals", np.zeros(3), "allowed (k, 2) finite [start, end] pairs"),
     ):
         write_npz_atomic(out / "checkpoint.npz", **(good | {key: value}))
         with pytest.raises(InputError, match=re.escape(needle)):

@@ -703,31 +703,54 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
 
     ``makespan_s``: from the first ``config.toml`` (written when a run starts) to the last
     ``summary.json`` (written when it ends), file times; it includes any pause between
-    sittings. ``busy_s``: the length of the union of the runs' computing intervals
-    [end − wall_time_s, end] (``wall_time_s`` of a resumed run covers its last sitting only),
-    i.e. the wall time during which at least one run was computing; ``run_s``: their sum;
-    ``resumed``: the runs computed in more than one sitting (or whose sittings are unknown).
-    With ``since`` (a file time, the start of this invocation): ``computed``, the number of runs
-    that ended after it (computed or finished by this invocation; the others were reused)."""
+    sittings. ``busy_s``: the length of the union of the runs' computing intervals, i.e. the
+    wall time during which at least one run was computing: each sitting's, as the summary
+    records them (``sitting_intervals``, each up to the sitting's last checkpoint), or, for a
+    summary of older code, [end − wall_time_s, end], its last sitting only; ``run_s``: their
+    sum; ``resumed``: the runs computed in more than one sitting (or whose sittings are
+    unknown); ``unrecorded``: those of them whose earlier sittings are not recorded (then
+    ``busy_s`` is a lower bound). With ``since`` (a file time, the start of this invocation):
+    ``computed``, the number of runs that ended after it (computed or finished by this
+    invocation; the others were reused)."""
     starts = [f.stat().st_mtime for f in runs.rglob("config.toml")]
-    intervals, resumed = [], 0
+    intervals, ends, resumed, unrecorded = [], [], 0, 0
     for f in runs.rglob("summary.json"):
         end = f.stat().st_mtime
         summary = read_json(f)
         summary = summary if isinstance(summary, dict) else {}
-        intervals.append((end - float(summary.get("wall_time_s") or 0.0), end))
-        resumed += summary.get("sittings") != 1  # (unknown in summaries of older code)
-    computed = {} if since is None else {"computed": sum(e >= since for _, e in intervals)}
+        several = summary.get("sittings") != 1  # (unknown in summaries of older code)
+        recorded = _recorded_intervals(summary)
+        if recorded is None:
+            recorded = [(end - float(summary.get("wall_time_s") or 0.0), end)]
+            unrecorded += several
+        intervals += recorded
+        ends.append(end)
+        resumed += several
+    computed = {} if since is None else {"computed": sum(e >= since for e in ends)}
     if not starts or not intervals:
         return {"runs": 0, "makespan_s": 0.0, "busy_s": 0.0, "run_s": 0.0, **computed}
     return {
-        "runs": len(intervals),
-        "makespan_s": max(e for _, e in intervals) - min(starts),
+        "runs": len(ends),
+        "makespan_s": max(ends) - min(starts),
         "busy_s": union_length(intervals),
         "run_s": sum(e - b for b, e in intervals),
         "resumed": resumed,
+        "unrecorded": unrecorded,
         **computed,
     }
+
+
+def _recorded_intervals(summary: dict) -> list[tuple[float, float]] | None:
+    """A summary's ``sitting_intervals`` as (start, end) pairs, None when absent or malformed
+    (a summary of older code, or damaged: the run counts as one of unknown sittings)."""
+    value = summary.get("sitting_intervals")
+    try:
+        pairs = [(float(a), float(b)) for a, b in value]
+    except (TypeError, ValueError):
+        return None
+    if not pairs or not all(np.isfinite(a) and np.isfinite(b) and b >= a for a, b in pairs):
+        return None
+    return pairs
 
 
 def _shown_folder(folder: Path) -> str:
@@ -839,6 +862,31 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.1f} h"
 
 
+def _lower_bound(makespan: dict) -> str:
+    """ ", a lower bound (…)" when some run's earlier sittings are not recorded."""
+    if not makespan.get("unrecorded", 1):
+        return ""
+    return " over the sittings they record, a lower bound"
+
+
+def _busy_text(makespan: dict) -> str:
+    """The runs' busy time, "at least" when some run's earlier sittings are not recorded."""
+    least = "at least " if makespan.get("unrecorded", 1) else ""
+    return f"{least}{makespan['busy_s'] / 60:.1f} min"
+
+
+def _sittings_counted(makespan: dict) -> str:
+    """Which sittings the busy time covers (see :func:`run_makespan`)."""
+    unrecorded = makespan.get("unrecorded", makespan.get("resumed", 1))
+    if not unrecorded:
+        return "over every sitting of every run"
+    runs = "run" if unrecorded == 1 else "runs"
+    return (
+        f"counting only the last sitting of the {unrecorded} {runs} whose sittings are not "
+        "recorded (made or resumed by older code)"
+    )
+
+
 def _wall_target_sentence(
     preset: Preset, makespan: dict, jobs: int, commits: int, wall: float | None = None
 ) -> str:
@@ -871,13 +919,14 @@ def _wall_target_sentence(
         )
     elif commits > 1:
         how = (
-            f"the runs were made by {commits} commits, in several sittings, so that time is a "
-            "sum over them, not one measurement"
+            f"the runs were made by {commits} commits, in several sittings, so that time is "
+            f"their busy time{_lower_bound(makespan)}, not one measurement"
         )
     else:
         how = (
             "the runs were computed in several sittings, by earlier invocations or resumed in "
-            "a later one, so that time is a sum over them, not one measurement"
+            f"a later one, so that time is their busy time{_lower_bound(makespan)}, not one "
+            "measurement"
         )
     sep = ", " if one_sitting else "; "
     return (
@@ -1320,9 +1369,9 @@ def _markdown(r: ReportData) -> str:
     lines += [
         f"Generated by `make report PRESET={preset.name}` (`python -m verification report --preset "
         f"{preset.name}`). Computing its {r.makespan['runs']} runs (main and sensitivity) took "
-        f"at least {r.makespan['busy_s'] / 60:.1f} min wall time on this "
+        f"{_busy_text(r.makespan)} wall time on this "
         f"machine with {r.jobs} parallel jobs (the time during which at least one run was "
-        "computing, counting each run's last sitting only; "
+        f"computing, {_sittings_counted(r.makespan)}; "
         f"{_duration(r.makespan['makespan_s'])} from the first start to the last "
         "finish, pauses between sittings included); the "
         f"main runs took {r.makespan['main']['busy_s'] / 60:.1f} min of that wall time "
