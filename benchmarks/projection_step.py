@@ -16,6 +16,7 @@ step, and their ratios.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from contextlib import contextmanager
@@ -115,7 +116,7 @@ def main(argv: list[str] | None = None) -> None:
             "rows": rows,
             "commit": git_commit(),
             "versions": versions(),
-            "machine": {"cpus": 2, "platform": platform.platform()},
+            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
             "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
         },
     )

@@ -238,6 +238,10 @@ def test_remove_approach_velocity_single_pair_and_tangential():
     # separating pairs are left alone
     out = remove_approach_velocity(-v, pos, np.array([[1, 0]]), np.array([[1.0, 0.0]]))
     np.testing.assert_array_equal(out, -v)
+    # a pair naming a grain that is not there is refused (not wrapped round to the last one)
+    for bad in ([[1, -1]], [[0, 2]]):
+        with pytest.raises(InputError, match=r"grain indices in \[.*allowed \[0, 1\]"):
+            remove_approach_velocity(v, pos, np.array(bad), np.array([[1.0, 0.0]]))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -187,7 +187,7 @@ def test_unique_and_count_match_numpy(seed):
     values = np.concatenate((rows.pcols[rp].ravel(), rows.wcols[rw]))
     uniq, inverse = pk.unique_inverse(values, 2 * rows.ng)
     ref_uniq, ref_inverse = np.unique(values, return_inverse=True)
-    assert np.array_equal(uniq, ref_uniq) and np.array_equal(inverse, ref_inverse)
+    assert same_bits(uniq, ref_uniq) and same_bits(inverse, ref_inverse)  # (int64 values)
     assert pk.count_distinct(rows.pcols, rp, rows.wcols, rw, 2 * rows.ng) == ref_uniq.size
 
 
@@ -237,14 +237,29 @@ def axis_rows(seed: int, ng: int = 40, kp: int = 90, nw: int = 10) -> _Rows:
     pb = (pa + rng.integers(1, ng, kp)) % ng
     nrm = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[rng.integers(0, 4, kp)]
     mob = rng.random(ng) > 0.3
+    keep = mob[pa] | mob[pb]  # (the solvers never build a row of two pinned grains)
     walls = rng.choice(ng, nw, replace=False)
-    return _Rows.with_walls(ng, pa, pb, nrm, mob, walls[: nw // 2], walls[nw // 2 :])
+    return _Rows.with_walls(
+        ng, pa[keep], pb[keep], nrm[keep], mob, walls[: nw // 2], walls[nw // 2 :]
+    )
+
+
+def dense_rows() -> _Rows:
+    """Many pairs among few grains: more Gram entries per row than gram_csc first allocates."""
+    rng = np.random.default_rng(31)
+    ng, kp = 6, 200
+    pa = rng.integers(0, ng, kp)
+    pb = (pa + rng.integers(1, ng, kp)) % ng
+    angle = rng.uniform(0.0, 2.0 * np.pi, kp)
+    nrm = np.column_stack((np.cos(angle), np.sin(angle)))
+    return _Rows.with_walls(ng, pa, pb, nrm, np.ones(ng, bool), np.array([0]), np.array([5]))
 
 
 def gram_systems():
     empty = np.empty(0, np.int64)
     yield from (random_rows(seed) for seed in range(4))
     yield from (axis_rows(seed) for seed in range(4))
+    yield dense_rows()
     yield _Rows.with_walls(
         5, np.array([0, 1]), np.array([1, 2]), np.eye(2), np.ones(5, bool), empty, empty
     )
@@ -266,6 +281,7 @@ def test_gram_matches_scipy_bit_for_bit():
     ones.pvals = np.ones_like(rows.pvals)
     ones.wvals = np.ones_like(rows.wvals)
     assert rows.gram().nnz < gram_reference(ones).nnz
+    assert dense_rows().gram().nnz > 16 * dense_rows().nc  # (the kernel grew its buffers)
 
 
 def copy_rows(rows: _Rows) -> _Rows:
@@ -293,6 +309,12 @@ def test_masked_gram_values_match_numpy_bit_for_bit():
                 masked_gram_values_reference(data, rows_e, cols_e, diag, on, shift),
             )
     assert tested >= 3
+    # a pattern without one diagonal entry per column (numpy's statement failed on it too)
+    rows_e, cols_e = np.zeros(3, np.int32), np.zeros(3, np.int64)
+    with pytest.raises(ValueError, match="one diagonal entry per column"):
+        pk.masked_gram_values(
+            np.ones(3), rows_e, cols_e, np.zeros(1, np.int64), np.ones(2, bool), 1.0
+        )
 
 
 def test_members_match_isin():
@@ -304,11 +326,15 @@ def test_members_match_isin():
 
 
 def test_clip_matches_numpy_bit_for_bit():
+    """Bit for bit np.clip for the correctors' bounds (0 < lo ≤ hi); for their bounds of +0
+    (σ = 0) what the call computes from it, target − v, then the floor max(·, −0)."""
     rng = np.random.default_rng(23)
     special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 0.1, 10.0, 1e-300])
     x = np.concatenate((spread(rng, 400), special))
-    for lo, hi in ((0.1, 10.0), (0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (2.0, 2.0), (-np.inf, 1.0)):
+    for lo, hi in ((0.1, 10.0), (2.0, 2.0), (1e-300, 1e300), (0.5, np.inf)):
         assert same_bits(pk.clip(x, lo, hi), np.clip(x, lo, hi)), (lo, hi)
+    ours, numpys = pk.clip(x, 0.0, 0.0) - x, np.clip(x, 0.0, 0.0) - x
+    assert same_bits(np.maximum(ours, -0.0), np.maximum(numpys, -0.0))
 
 
 def _stepped(state_file: str, rule: str, push: str, steps: int):
@@ -373,3 +399,5 @@ def test_rows_of_is_fancy_indexing():
         np.arange(300)[::-1],
     ):
         assert same_bits(_rows_of(a, index), a[index])
+    with pytest.raises(IndexError, match="boolean index of shape"):
+        _rows_of(a, np.ones(299, bool))

@@ -184,7 +184,8 @@ def gram_block_csc(indptr, indices, data, rows, nc, shift):  # pragma: no cover 
 
 @njit(cache=True)
 def unique_inverse(values, size):  # pragma: no cover - compiled
-    """``np.unique(values, return_inverse=True)`` for integers in [0, size)."""
+    """``np.unique(values, return_inverse=True)`` for integers in [0, size) (both results
+    int64; no bounds check: the callers pass grain or coordinate indices)."""
     pos = np.full(size, -1, np.int64)
     for v in values:
         pos[v] = 0
@@ -313,6 +314,8 @@ def masked_gram_values(data, rows, cols, diag, on, shift):  # pragma: no cover -
     """The values of M[sel][:, sel] + shift·I on M's whole pattern, identity rows outside
     ``sel`` (``on``): ``np.where(on[rows] & on[cols], data, 0.0)``, then the diagonal entries
     (positions ``diag``, one per column in column order) plus ``np.where(on, shift, 1.0)``."""
+    if diag.shape[0] != on.shape[0]:  # (numpy's statement fails to broadcast here)
+        raise ValueError("masked_gram_values: one diagonal entry per column is needed")
     out = np.empty(data.shape[0], np.float64)
     for p in range(data.shape[0]):
         out[p] = data[p] if on[rows[p]] and on[cols[p]] else 0.0
@@ -323,15 +326,17 @@ def masked_gram_values(data, rows, cols, diag, on, shift):  # pragma: no cover -
 
 @njit(cache=True)
 def clip(x, lo, hi):  # pragma: no cover - compiled
-    """``np.clip(x, lo, hi)`` for floats and bounds that are not NaN (numpy's own treatment of
-    a NaN bound changed between versions): numpy's loop, min(max(x, lo), hi) with
-    max(a, b) = a > b ? a : b and min(a, b) = a < b ? a : b, a NaN in x kept."""
+    """``np.clip(x, lo, hi)`` for floats: min(max(x, lo), hi) with max(a, b) = a > b ? a : b
+    and min(a, b) = a < b ? a : b, a NaN in x kept (numpy 1.x's loop). Bit for bit numpy's for
+    bounds 0 < lo ≤ hi, on numpy 1.x and 2.x; they differ in the sign of a zero result for
+    bounds of ±0 (numpy 2.x) and for NaN bounds (numpy 1.x ignores them, 2.x and this return
+    NaN), differences that the interior point correctors absorb (see the call)."""
     out = np.empty(x.shape[0], np.float64)
     for k in range(x.shape[0]):
         v = x[k]
-        if not v != v:
+        if v == v:
             v = v if v > lo else lo
-        if not v != v:
+        if v == v:
             v = v if v < hi else hi
         out[k] = v
     return out

@@ -235,6 +235,8 @@ def _rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
     ``np.take``/``np.compress`` (numpy's fancy indexing of 2-D arrays costs ≈ 5× as much:
     216 against 35 µs for 2 × 5000 rows here, a tenth of a `project` step in all)."""
     if index.dtype == np.bool_:
+        if index.shape != a.shape[:1]:  # (np.compress would cut the rows to a short mask)
+            raise IndexError(f"boolean index of shape {index.shape} for {a.shape[0]} rows")
         return np.compress(index, a, axis=0)
     return np.take(a, index, axis=0)
 
@@ -979,6 +981,9 @@ def _centrality_correctors(
             break
         trial = min(1.0, 1.5 * alpha + 0.1)
         v = (lam + trial * dl) * (s + trial * ds)
+        # (μ_target ≥ 0: bounds > 0, or both +0 when σ = 0, where numpy 2.x's clip may give −0
+        # for v = −0 and target − v is +0 either way; NaN bounds, from a NaN step, give a NaN
+        # correction, which the finiteness check below refuses whatever clip returned)
         target = _pk.clip(v, 0.1 * mu_target, 10.0 * mu_target)
         corr = np.maximum(target - v, -10.0 * mu_target)
         # M Δλ − Δs = 0, s Δλ + λ Δs = corr
@@ -1173,6 +1178,10 @@ def remove_approach_velocity(
     nm = np.asarray(normals, dtype=np.float64).reshape(-1, 2)
     if pr.shape != nm.shape:
         raise InputError(f"pairs {pr.shape} and normals {nm.shape} must have the same shape")
+    if pr.size and (pr.min() < 0 or pr.max() >= n):
+        raise InputError(
+            f"pairs hold grain indices in [{pr.min()}, {pr.max()}]: allowed [0, {n - 1}]"
+        )
     mobile = np.ones(n, dtype=bool) if pinned is None else ~np.asarray(pinned, dtype=bool)
     vel[~mobile] = 0.0
     low = high = np.zeros(0, dtype=np.intp)
