@@ -586,10 +586,16 @@ def test_the_page_states_the_presets_wall_time_target():
     assert "not met: 3.0 times as long (90.0 min, measured in one sitting" in over
     near = _wall_target_sentence(paper, fresh | {"busy_s": 1800.0}, 2, 1, 1890.0)
     assert near.startswith(" The target") and "just above it (31.5 min, measured" in near
-    # runs of two commits: the busy time, a sum over sittings
-    missed = _wall_target_sentence(paper, fresh | {"busy_s": 5400.0}, 2, 2, 100.0)
+    # runs of two commits: the busy time over their sittings
+    missed = _wall_target_sentence(paper, fresh | {"busy_s": 5400.0, "unrecorded": 0}, 2, 2, 100.0)
     assert "not met: 3.0 times as long (90.0 min; the runs were made by 2 commits" in missed
-    assert missed.endswith("not one measurement).")
+    assert missed.endswith("so that time is their busy time, not one measurement).")
+    # ... of which some do not record their earlier sittings: a lower bound
+    older = fresh | {"busy_s": 5400.0, "unrecorded": 3}
+    lower = _wall_target_sentence(paper, older, 2, 2, 100.0)
+    assert "not met: at least 3.0 times as long (90.0 min;" in lower and "a lower bound" in lower
+    unknown = _wall_target_sentence(paper, older | {"busy_s": 1200.0}, 2, 2, 100.0)
+    assert "not known (20.0 min;" in unknown and "a lower bound" in unknown
     # one commit, but the runs were reused, or some resumed: not one measurement either
     for other in ({"computed": 0}, {"resumed": 4}):
         text = _wall_target_sentence(paper, fresh | other, 2, 1, 60.0)

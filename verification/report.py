@@ -906,12 +906,13 @@ def _wall_target_sentence(
     )
     took = (wall if one_sitting else makespan["busy_s"]) / 60.0
     ratio = took / target
+    lower = not one_sitting and makespan.get("unrecorded", 1)  # (took is a lower bound)
     if ratio <= 1.0:
-        verdict = "met"
+        verdict = "not known" if lower else "met"
     elif ratio < 1.1:
-        verdict = "just above it"
+        verdict = "above it" if lower else "just above it"
     else:
-        verdict = f"not met: {ratio:.1f} times as long"
+        verdict = f"not met: {'at least ' if lower else ''}{ratio:.1f} times as long"
     if one_sitting:
         how = (
             "measured in one sitting: this invocation computed every run and took that wall "
