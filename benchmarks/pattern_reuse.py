@@ -17,6 +17,7 @@ account for, which the timed ratios show only within the machine's noise (a few 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import platform
 import time
 from pathlib import Path
@@ -56,26 +57,59 @@ def simulation(state_file: str, rule: str, push: str, afresh: bool) -> Simulatio
     return sim
 
 
-def run_case(state_file: str, rule: str, push: str, steps: int, chunk: int) -> dict:
-    sims = {"reuse": simulation(state_file, rule, push, False)}
-    sims["afresh"] = simulation(state_file, rule, push, True)
+def step_interleaved(
+    sims: dict[str, Simulation], steps: int, chunk: int, context=None
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Five warm-up steps each (kernels loaded, caches warm), then ``steps`` steps of every
+    simulation in turns of ``chunk``, so that a drift of the machine's speed hits all alike;
+    ``context(name)``: a context manager around each turn of that simulation (None: none).
+    Returns the wall time and the contact step's time of each, in seconds."""
+    around = context or (lambda name: contextlib.nullcontext())
     wall = dict.fromkeys(sims, 0.0)
     contacts = dict.fromkeys(sims, 0.0)
-    for sim in sims.values():  # kernels loaded, caches warm
-        for _ in range(5):
-            sim.step()
+    for name, sim in sims.items():
+        with around(name):
+            for _ in range(5):
+                sim.step()
     done = 0
     while done < steps:
         n = min(chunk, steps - done)
         for name, sim in sims.items():
-            c0 = sim.timings["contacts"]
-            t0 = time.perf_counter()
-            for _ in range(n):
-                sim.step()
-            wall[name] += time.perf_counter() - t0
-            contacts[name] += sim.timings["contacts"] - c0
+            with around(name):
+                c0 = sim.timings["contacts"]
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    sim.step()
+                wall[name] += time.perf_counter() - t0
+                contacts[name] += sim.timings["contacts"] - c0
         done += n
-    a, b = sims["reuse"].state, sims["afresh"].state
+    return wall, contacts
+
+
+def timing_rows(wall: dict, contacts: dict, steps: int, before: str, after: str) -> dict:
+    """ms per step of the whole step and of the contact step for each simulation, and the
+    speed-ups of ``after`` over ``before``."""
+    return {
+        "steps": steps,
+        "ms_per_step": {k: 1e3 * v / steps for k, v in wall.items()},
+        "contacts_ms_per_step": {k: 1e3 * v / steps for k, v in contacts.items()},
+        "step_speed_up": wall[before] / wall[after],
+        "contacts_speed_up": contacts[before] / contacts[after],
+    }
+
+
+def same_state(a: Simulation, b: Simulation) -> bool:
+    """Whether two simulations stand at the same positions and velocities, bit for bit."""
+    return bool(
+        np.array_equal(a.state.positions, b.state.positions)
+        and np.array_equal(a.state.velocities, b.state.velocities)
+    )
+
+
+def run_case(state_file: str, rule: str, push: str, steps: int, chunk: int) -> dict:
+    sims = {"reuse": simulation(state_file, rule, push, False)}
+    sims["afresh"] = simulation(state_file, rule, push, True)
+    wall, contacts = step_interleaved(sims, steps, chunk)
     cache = sims["reuse"].neighbours.patterns
     # what a reuse saves: one ordering and symbolic analysis of the last pattern (median)
     analysis_ms, last = None, cache.last_pattern
@@ -86,12 +120,7 @@ def run_case(state_file: str, rule: str, push: str, steps: int, chunk: int) -> d
             PatternCholesky(*last)
             times.append(time.perf_counter() - t0)
         analysis_ms = 1e3 * float(np.median(times))
-    return {
-        "steps": steps,
-        "ms_per_step": {k: 1e3 * v / steps for k, v in wall.items()},
-        "contacts_ms_per_step": {k: 1e3 * v / steps for k, v in contacts.items()},
-        "step_speed_up": wall["afresh"] / wall["reuse"],
-        "contacts_speed_up": contacts["afresh"] / contacts["reuse"],
+    return timing_rows(wall, contacts, steps, "afresh", "reuse") | {
         "hits": cache.hits,
         "misses": cache.misses,
         "rows": None if last is None else int(last[0].size - 1),
@@ -100,9 +129,7 @@ def run_case(state_file: str, rule: str, push: str, steps: int, chunk: int) -> d
         "expected_saving_ms_per_step": None
         if analysis_ms is None
         else analysis_ms * cache.hits / (steps + 5),
-        "bit_identical": bool(
-            np.array_equal(a.positions, b.positions) and np.array_equal(a.velocities, b.velocities)
-        ),
+        "bit_identical": same_state(sims["reuse"], sims["afresh"]),
     }
 
 

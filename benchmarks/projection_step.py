@@ -22,8 +22,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
-from pattern_reuse import CASES, simulation
+from pattern_reuse import CASES, same_state, simulation, step_interleaved, timing_rows
 from pressure_solve import load_baseline
 
 import porenet.contacts
@@ -54,34 +53,11 @@ def projections_of(module):
 def run_case(baseline, state_file: str, rule: str, push: str, steps: int, chunk: int) -> dict:
     modules = {"current": None, "baseline": baseline}
     sims = {name: simulation(state_file, rule, push, False) for name in modules}
-    wall = dict.fromkeys(sims, 0.0)
-    contacts = dict.fromkeys(sims, 0.0)
-    for name, sim in sims.items():  # kernels loaded, caches warm
-        with projections_of(modules[name]):
-            for _ in range(5):
-                sim.step()
-    done = 0
-    while done < steps:
-        n = min(chunk, steps - done)
-        for name, sim in sims.items():
-            with projections_of(modules[name]):
-                c0 = sim.timings["contacts"]
-                t0 = time.perf_counter()
-                for _ in range(n):
-                    sim.step()
-                wall[name] += time.perf_counter() - t0
-                contacts[name] += sim.timings["contacts"] - c0
-        done += n
-    a, b = sims["current"].state, sims["baseline"].state
-    return {
-        "steps": steps,
-        "ms_per_step": {k: 1e3 * v / steps for k, v in wall.items()},
-        "contacts_ms_per_step": {k: 1e3 * v / steps for k, v in contacts.items()},
-        "step_speed_up": wall["baseline"] / wall["current"],
-        "contacts_speed_up": contacts["baseline"] / contacts["current"],
-        "bit_identical": bool(
-            np.array_equal(a.positions, b.positions) and np.array_equal(a.velocities, b.velocities)
-        ),
+    wall, contacts = step_interleaved(
+        sims, steps, chunk, lambda name: projections_of(modules[name])
+    )
+    return timing_rows(wall, contacts, steps, "baseline", "current") | {
+        "bit_identical": same_state(sims["current"], sims["baseline"]),
     }
 
 

@@ -608,26 +608,12 @@ def test_interior_point_warm_start_saves_iterations_not_accuracy(monkeypatch):
 def test_the_projections_reuse_analysed_patterns_with_the_same_bits():
     """The ``project`` push-back on the late φ = 0.80 state of the benchmarks: reusing the
     run's last analysed Gram pattern (the default) against analysing every one afresh."""
-    from pathlib import Path
+    from stored_states import stored_state_simulation
 
     from porenet.cholesky import PatternCache
-    from porenet.params import SimulationConfig
-    from porenet.simulation import NetworkState, Simulation
-
-    data = np.load(Path(__file__).parents[1] / "benchmarks" / "data" / "late_40x40_phi080.npz")
-    cfg = SimulationConfig().with_overrides(
-        {
-            "network.nx": 40,
-            "network.ny": 40,
-            "network.porosity": float(data["porosity"]),
-            "run.checkpoint_every": 10**6,
-            "dynamics.line_push": "project",
-        }
-    )
 
     def run(patterns):
-        state = NetworkState(0, 0.0, data["positions"].copy(), data["velocities"].copy())
-        sim = Simulation(cfg, state=state)
+        sim = stored_state_simulation("late_40x40_phi080.npz", push="project")
         sim.step()  # (step 0 resets the neighbour list, and its cache)
         if patterns is not None:
             sim.neighbours.patterns = patterns

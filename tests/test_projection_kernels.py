@@ -338,24 +338,9 @@ def test_clip_matches_numpy_bit_for_bit():
 
 
 def _stepped(state_file: str, rule: str, push: str, steps: int):
-    from pathlib import Path
+    from stored_states import stored_state_simulation
 
-    from porenet.params import SimulationConfig
-    from porenet.simulation import NetworkState, Simulation
-
-    data = np.load(Path(__file__).parents[1] / "benchmarks" / "data" / state_file)
-    cfg = SimulationConfig().with_overrides(
-        {
-            "network.nx": 40,
-            "network.ny": 40,
-            "network.porosity": float(data["porosity"]),
-            "run.checkpoint_every": 10**6,
-            "dynamics.contact_rule": rule,
-            "dynamics.line_push": push,
-        }
-    )
-    state = NetworkState(0, 0.0, data["positions"].copy(), data["velocities"].copy())
-    sim = Simulation(cfg, state=state)
+    sim = stored_state_simulation(state_file, rule, push)
     for _ in range(steps):
         sim.step()
     return sim.state
