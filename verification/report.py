@@ -862,22 +862,26 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.1f} h"
 
 
+def _unrecorded(makespan: dict) -> int:
+    """The runs whose earlier sittings the busy time misses (:func:`run_makespan`; unknown,
+    so taken as some, when it does not say)."""
+    return int(makespan.get("unrecorded", 1))
+
+
 def _lower_bound(makespan: dict) -> str:
-    """ ", a lower bound (…)" when some run's earlier sittings are not recorded."""
-    if not makespan.get("unrecorded", 1):
-        return ""
-    return " over the sittings they record, a lower bound"
+    """What qualifies the busy time as a lower bound ('' when it covers every sitting)."""
+    return " over the sittings they record, a lower bound" if _unrecorded(makespan) else ""
 
 
 def _busy_text(makespan: dict) -> str:
     """The runs' busy time, "at least" when some run's earlier sittings are not recorded."""
-    least = "at least " if makespan.get("unrecorded", 1) else ""
+    least = "at least " if _unrecorded(makespan) else ""
     return f"{least}{makespan['busy_s'] / 60:.1f} min"
 
 
 def _sittings_counted(makespan: dict) -> str:
     """Which sittings the busy time covers (see :func:`run_makespan`)."""
-    unrecorded = makespan.get("unrecorded", makespan.get("resumed", 1))
+    unrecorded = _unrecorded(makespan)
     if not unrecorded:
         return "over every sitting of every run"
     runs = "run" if unrecorded == 1 else "runs"
@@ -906,7 +910,7 @@ def _wall_target_sentence(
     )
     took = (wall if one_sitting else makespan["busy_s"]) / 60.0
     ratio = took / target
-    lower = not one_sitting and makespan.get("unrecorded", 1)  # (took is a lower bound)
+    lower = not one_sitting and _unrecorded(makespan)  # (took is a lower bound)
     if ratio <= 1.0:
         verdict = "not known" if lower else "met"
     elif ratio < 1.1:
