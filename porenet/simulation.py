@@ -412,7 +412,12 @@ class Simulation:
             raise InputError("checkpoint's run time is damaged: " + ", ".join(bad))
         self.run_time_s, self.run_time_from_step, self.sittings = run_time, start, sittings
         self.run_time_origin = origin
-        self.sitting_intervals = _sitting_intervals(arrays)
+        intervals = _sitting_intervals(arrays)
+        if intervals is None and sittings == 0:
+            intervals = []  # (a copy restarted by code that recorded no intervals: none yet)
+        elif intervals is not None and len(intervals) != sittings:
+            intervals = None  # (mixed code versions: which sittings they are is not known)
+        self.sitting_intervals = intervals
         self.timings = dict(zip(TIMING_KEYS, timings.tolist(), strict=True))
 
 

@@ -596,6 +596,8 @@ def test_the_page_states_the_presets_wall_time_target():
     assert "not met: at least 3.0 times as long (90.0 min;" in lower and "a lower bound" in lower
     unknown = _wall_target_sentence(paper, older | {"busy_s": 1200.0}, 2, 2, 100.0)
     assert "not known (20.0 min;" in unknown and "a lower bound" in unknown
+    above = _wall_target_sentence(paper, older | {"busy_s": 1860.0}, 2, 2, 100.0)
+    assert ": above it (31.0 min;" in above
     # one commit, but the runs were reused, or some resumed: not one measurement either
     for other in ({"computed": 0}, {"resumed": 4}):
         text = _wall_target_sentence(paper, fresh | other, 2, 1, 60.0)
@@ -745,15 +747,20 @@ def test_the_busy_time_covers_every_recorded_sitting(tmp_path):
     assert span["busy_s"] == 250.0 and span["run_s"] == 300.0
     assert (span["runs"], span["resumed"], span["unrecorded"]) == (2, 1, 0)
     assert span["makespan_s"] == 4050.0
-    assert (
-        _busy_text(span) == "4.2 min"
-        and _sittings_counted(span) == "over every sitting of every run"
-    )
+    assert _busy_text(span) == "4.2 min"
+    assert _sittings_counted(span).startswith("over every sitting of every run")
+    # an older summary of one sitting is complete without intervals
+    run("e", 1300.0, wall_time_s=20.0, sittings=1)
+    assert run_makespan(tmp_path)["unrecorded"] == 0
+    (tmp_path / "e" / "summary.json").unlink()
     # a resumed run of older code: only its last sitting (5400–5500) is known
     run("c", 5500.0, wall_time_s=100.0, sittings=2)
-    # damaged intervals count as unrecorded
+    # damaged intervals, or not as many as the sittings, count as unrecorded
     run("d", 5600.0, wall_time_s=10.0, sittings=3, sitting_intervals=[[5, 1]])
+    run("f", 5700.0, wall_time_s=10.0, sittings=3, sitting_intervals=[[5690, 5700]])
     span = run_makespan(tmp_path)
-    assert span["busy_s"] == 250.0 + 100.0 + 10.0 and span["unrecorded"] == 2
+    assert span["busy_s"] == 250.0 + 100.0 + 10.0 + 10.0 and span["unrecorded"] == 3
     assert _busy_text(span).startswith("at least ")
-    assert "of the 2 runs whose sittings are not recorded" in _sittings_counted(span)
+    assert "of the 3 runs whose sittings are not recorded" in _sittings_counted(span)
+    empty = run_makespan(tmp_path / "nothing")
+    assert empty["unrecorded"] == 0 and empty["resumed"] == 0

@@ -259,7 +259,20 @@ def test_run_time_is_carried_across_sittings_by_the_checkpoint(tmp_path):
     assert [tuple(iv) for iv in second["sitting_intervals"][:1]] == [(a1, b1)]
     (a2, b2) = second["sitting_intervals"][1]
     assert len(second["sitting_intervals"]) == 2 and b1 < a2 < b2
-    assert b2 - a2 == pytest.approx(second["wall_time_s"], abs=0.5)
+    # each sitting's interval is its share of the run time (up to the rounding of epoch s)
+    assert b1 - a1 == pytest.approx(float(at_20["run_time_s"]), abs=1e-5)
+    lengths = sum(e - s for s, e in second["sitting_intervals"])
+    assert lengths == pytest.approx(second["run_time_s"], abs=1e-5)
+
+    # a checkpoint of the code before the intervals (run time, no intervals): not recorded
+    arrays = read_npz(out / "checkpoint.npz")
+    del arrays["sitting_intervals"]
+    write_npz_atomic(out / "checkpoint.npz", **arrays)
+    older = resume_run(out, progress=None, max_steps=70)
+    assert older["sitting_intervals"] is None and older["sittings"] == 3
+    from verification.report import run_makespan
+
+    assert run_makespan(out.parent)["unrecorded"] == 1
 
     # a checkpoint of older code (no run time): only the steps since it are counted
     arrays = read_npz(out / "checkpoint.npz")

@@ -728,7 +728,10 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
         resumed += several
     computed = {} if since is None else {"computed": sum(e >= since for e in ends)}
     if not starts or not intervals:
-        return {"runs": 0, "makespan_s": 0.0, "busy_s": 0.0, "run_s": 0.0, **computed}
+        return {
+            "runs": 0, "makespan_s": 0.0, "busy_s": 0.0, "run_s": 0.0, "resumed": 0,
+            "unrecorded": 0, **computed,
+        }  # fmt: skip
     return {
         "runs": len(ends),
         "makespan_s": max(ends) - min(starts),
@@ -749,6 +752,8 @@ def _recorded_intervals(summary: dict) -> list[tuple[float, float]] | None:
     except (TypeError, ValueError):
         return None
     if not pairs or not all(np.isfinite(a) and np.isfinite(b) and b >= a for a, b in pairs):
+        return None
+    if len(pairs) != summary.get("sittings"):  # (not the sittings it counts: mixed versions)
         return None
     return pairs
 
@@ -883,7 +888,7 @@ def _sittings_counted(makespan: dict) -> str:
     """Which sittings the busy time covers (see :func:`run_makespan`)."""
     unrecorded = _unrecorded(makespan)
     if not unrecorded:
-        return "over every sitting of every run"
+        return "over every sitting of every run, each up to its end or its last checkpoint"
     runs = "run" if unrecorded == 1 else "runs"
     return (
         f"counting only the last sitting of the {unrecorded} {runs} whose sittings are not "
@@ -1379,7 +1384,7 @@ def _markdown(r: ReportData) -> str:
         f"computing, {_sittings_counted(r.makespan)}; "
         f"{_duration(r.makespan['makespan_s'])} from the first start to the last "
         "finish, pauses between sittings included); the "
-        f"main runs took {r.makespan['main']['busy_s'] / 60:.1f} min of that wall time "
+        f"main runs took {_busy_text(r.makespan['main'])} of that wall time "
         f"({run_wall:.0f} s of run time summed over runs)"
         f"; {invocation}. Every number below is computed from the runs, made by the code "
         "at the commits listed in the provenance section, and analysed by the code at the "
