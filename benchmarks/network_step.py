@@ -66,7 +66,9 @@ BASELINE_STEP = "65a6dea"
 KERNEL_USERS = (porenet.flow, porenet.throats)
 
 
-def config(n: int, porosity: float, rule: str, path: str = "incremental") -> SimulationConfig:
+def config(
+    n: int, porosity: float, rule: str, path: str = "incremental", push: str = "along_flow"
+) -> SimulationConfig:
     return SimulationConfig().with_overrides(
         {
             "network.nx": n,
@@ -74,6 +76,7 @@ def config(n: int, porosity: float, rule: str, path: str = "incremental") -> Sim
             "network.porosity": porosity,
             "dynamics.triangulation": path,
             "dynamics.contact_rule": rule,
+            "dynamics.line_push": push,
             "run.checkpoint_every": 10**9,
         }
     )
@@ -116,10 +119,12 @@ def step_row(sim: Simulation, steps: int, wall: float, start: tuple[dict, int]) 
 
 
 def jammed_simulation(
-    rule: str, path: Path = JAMMED, triangulation: str = "incremental"
+    rule: str, path: Path = JAMMED, triangulation: str = "incremental", push: str = "along_flow"
 ) -> Simulation:
+    """A 40×40 simulation at step 0 from a stored state (``benchmarks/data/*.npz``: positions,
+    velocities, porosity)."""
     data = np.load(path)
-    cfg = config(40, float(data["porosity"]), rule, triangulation)
+    cfg = config(40, float(data["porosity"]), rule, triangulation, push)
     state = NetworkState(
         step=0, time=0.0, positions=data["positions"].copy(), velocities=data["velocities"].copy()
     )

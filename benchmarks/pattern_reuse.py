@@ -23,11 +23,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from network_step import jammed_simulation
 
 from porenet.cholesky import PatternCache, PatternCholesky
 from porenet.io import git_commit, versions, write_json_atomic
-from porenet.params import SimulationConfig
-from porenet.simulation import NetworkState, Simulation
+from porenet.simulation import Simulation
 
 HERE = Path(__file__).resolve().parent
 CASES = (
@@ -38,19 +38,7 @@ CASES = (
 
 
 def simulation(state_file: str, rule: str, push: str, afresh: bool) -> Simulation:
-    data = np.load(HERE / "data" / state_file)
-    cfg = SimulationConfig().with_overrides(
-        {
-            "network.nx": 40,
-            "network.ny": 40,
-            "network.porosity": float(data["porosity"]),
-            "run.checkpoint_every": 10**9,
-            "dynamics.contact_rule": rule,
-            "dynamics.line_push": push,
-        }
-    )
-    state = NetworkState(0, 0.0, data["positions"].copy(), data["velocities"].copy())
-    sim = Simulation(cfg, state=state)
+    sim = jammed_simulation(rule, HERE / "data" / state_file, push=push)
     sim.step()  # step 0 resets the neighbour list (and its cache): replace it after
     if afresh:
         sim.neighbours.patterns = PatternCache(reuse=False)

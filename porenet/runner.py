@@ -44,7 +44,13 @@ from porenet.io import (
     write_text_atomic,
 )
 from porenet.params import SimulationConfig, check_resources, config_to_toml, load_config
-from porenet.simulation import SERIES, Simulation, run_time_arrays, unrecorded_origin
+from porenet.simulation import (
+    SERIES,
+    Simulation,
+    interval_pairs,
+    run_time_arrays,
+    unrecorded_origin,
+)
 from porenet.snapshots import (
     drop_after,
     is_snapshot_step,
@@ -792,6 +798,20 @@ class RunTime:
     steps: float
     complete: bool
     origin: str = "start"
+
+
+def sitting_intervals_of(summary: dict) -> list[tuple[float, float]] | None:
+    """The computing intervals of every sitting a ``summary.json`` records, as (start, end)
+    pairs; None when it records none (older code), damaged ones, or not one per sitting
+    (mixed code versions): then only its last sitting's time is known."""
+    try:
+        iv = np.asarray(summary.get("sitting_intervals"), dtype=float)
+    except (TypeError, ValueError):
+        return None
+    pairs = interval_pairs(iv)
+    if not pairs or len(pairs) != summary.get("sittings"):
+        return None
+    return pairs
 
 
 def run_time_of(summary: dict) -> RunTime:

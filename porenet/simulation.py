@@ -421,6 +421,14 @@ class Simulation:
         self.timings = dict(zip(TIMING_KEYS, timings.tolist(), strict=True))
 
 
+def interval_pairs(iv: np.ndarray) -> list[tuple[float, float]] | None:
+    """A float array as [start, end] pairs: None unless its shape is (k, 2) and every pair is
+    finite with end ≥ start."""
+    if iv.ndim != 2 or iv.shape[1] != 2 or not np.isfinite(iv).all() or (iv[:, 1] < iv[:, 0]).any():
+        return None
+    return [(float(a), float(b)) for a, b in iv]
+
+
 def _sitting_intervals(arrays: dict[str, np.ndarray]) -> list[tuple[float, float]] | None:
     """A checkpoint's sitting intervals (None: not recorded, by older code); damaged ones are
     an :class:`InputError`."""
@@ -430,12 +438,13 @@ def _sitting_intervals(arrays: dict[str, np.ndarray]) -> list[tuple[float, float
         iv = np.asarray(arrays["sitting_intervals"], dtype=float)
     except (TypeError, ValueError):
         raise InputError("checkpoint's sitting intervals are damaged (not numbers)") from None
-    if iv.ndim != 2 or iv.shape[1] != 2 or not np.isfinite(iv).all() or (iv[:, 1] < iv[:, 0]).any():
+    pairs = interval_pairs(iv)
+    if pairs is None:
         raise InputError(
             f"checkpoint's sitting intervals are damaged: shape {iv.shape}, allowed (k, 2) "
             "finite [start, end] pairs with end >= start"
         )
-    return [(float(a), float(b)) for a, b in iv]
+    return pairs
 
 
 def grain_reynolds_number(config: SimulationConfig, speed: float) -> float:

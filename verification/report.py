@@ -56,6 +56,7 @@ from porenet.runner import (
     restart_run_time,
     rewrite_config,
     run_time_of,
+    sitting_intervals_of,
 )
 from porenet.sweep import (
     SweepTask,
@@ -719,7 +720,7 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
         summary = read_json(f)
         summary = summary if isinstance(summary, dict) else {}
         several = summary.get("sittings") != 1  # (unknown in summaries of older code)
-        recorded = _recorded_intervals(summary)
+        recorded = sitting_intervals_of(summary)
         if recorded is None:
             recorded = [(end - float(summary.get("wall_time_s") or 0.0), end)]
             unrecorded += several
@@ -741,21 +742,6 @@ def run_makespan(runs: Path, since: float | None = None) -> dict:
         "unrecorded": unrecorded,
         **computed,
     }
-
-
-def _recorded_intervals(summary: dict) -> list[tuple[float, float]] | None:
-    """A summary's ``sitting_intervals`` as (start, end) pairs, None when absent or malformed
-    (a summary of older code, or damaged: the run counts as one of unknown sittings)."""
-    value = summary.get("sitting_intervals")
-    try:
-        pairs = [(float(a), float(b)) for a, b in value]
-    except (TypeError, ValueError):
-        return None
-    if not pairs or not all(np.isfinite(a) and np.isfinite(b) and b >= a for a, b in pairs):
-        return None
-    if len(pairs) != summary.get("sittings"):  # (not the sittings it counts: mixed versions)
-        return None
-    return pairs
 
 
 def _shown_folder(folder: Path) -> str:
